@@ -1,0 +1,1 @@
+"""ppi-jax: the PPI bimanual diffusion policy as pure JAX."""
