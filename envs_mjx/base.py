@@ -1,0 +1,559 @@
+"""The env API: `State`, the generic bimanual env built from a task definition, and wrappers.
+
+An env is a frozen dataclass of static things (models, indices, config) and three pure
+functions: ``reset(key) -> State``, ``step(state, action) -> State`` and
+``expert_plan(state) -> (max_episode_steps, 2, 8)``. Nothing in it mutates; batching is
+``jax.vmap`` (see `vmap_env`), episode limits are a wrapper (`episode_limit`).
+
+One control step (``control_dt``) is:
+  1. clamp the action (target grasp-point poses + openness) to the reachable box;
+  2. update the grasp welds from the contacts of the current state and the commanded openness
+     (RLBench-style attach: a closed gripper touching an object gets welded to it at the
+     current relative pose; opening the gripper releases it);
+  3. ``substeps`` physics steps (``lax.scan`` of ``mjx.step``) while the mocap targets move
+     linearly from the previous target to the new one, so the hands follow a smooth path;
+  4. observations (ray-cast point cloud, proprioception), object poses, success.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs_mjx import camera, robot, scene
+
+# Contacts closer than this count as touching (m); MJX keeps every candidate pair with its
+# signed distance, so "in contact" is a threshold on that distance.
+TOUCH_DIST = 0.002
+
+
+@flax.struct.dataclass
+class State:
+    """Env state (a pytree). Shapes are unbatched; ``vmap_env`` adds a leading batch axis."""
+
+    data: mjx.Data
+    obs: dict
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict
+    info: dict
+
+
+class TaskDef(NamedTuple):
+    """What a task contributes to the generic env (each task module exports one as TASK).
+
+    Attributes:
+      name: registry name.
+      instructions: language instruction strings; ``info["instruction"]`` indexes them.
+      default_config: () -> ConfigDict with the common keys of ``common_config`` plus the
+        task's own.
+      add_objects: (spec, config) -> object body names (world children with a free joint).
+      init: (key, config) -> (object_qpos (n, 7) [xyz, wxyz], extra_info dict of arrays).
+      success: (config, scene_info, data, info, touch) -> () bool, where ``touch`` is the
+        dict returned by `contact_summary`.
+      expert: (config, scene_info, state) -> (T, 2, 8) plan, T <= max_episode_steps.
+      tracked_object: index of the object carrying the pointflow labels.
+    """
+
+    name: str
+    instructions: tuple[str, ...]
+    default_config: Callable[[], ml_collections.ConfigDict]
+    add_objects: Callable
+    init: Callable
+    success: Callable
+    expert: Callable
+    tracked_object: int = 0
+
+
+def common_config() -> ml_collections.ConfigDict:
+    """Env settings shared by all tasks (tasks add their own keys on top)."""
+    c = ml_collections.ConfigDict()
+    c.control_dt = 0.1  # s per action (10 Hz)
+    c.physics_dt = 0.005  # s per physics step
+    c.solver_iterations = 6
+    c.ls_iterations = 8
+    c.max_episode_steps = 100
+    c.num_points = 2048
+    c.camera_width = 48
+    c.camera_height = 48
+    c.crop_lo = scene.CROP_LO
+    c.crop_hi = scene.CROP_HI
+    # Grasp welds: "pinch" needs the object touching both fingers of the closed hand,
+    # "contact" any part of the closed hand (two-handed squeezes of large objects).
+    c.grasp_mode = "pinch"
+    c.friction_grasp_only = False
+    # Random workspace yaw (rad, uniform in +-) and xy offset (m, uniform in +-) of the layout.
+    c.workspace_yaw = float(np.pi / 16)
+    c.workspace_offset = 0.03
+    return c
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Env:
+    """A bimanual env: static description plus pure reset / step / expert_plan functions."""
+
+    name: str
+    config: ml_collections.ConfigDict
+    mj_model: mujoco.MjModel
+    mjx_model: mjx.Model
+    scene: scene.SceneInfo
+    instructions: tuple[str, ...]
+    n_objects: int
+    tracked_object: int
+    action_shape: tuple[int, int]
+    control_dt: float
+    max_episode_steps: int
+    substeps: int
+    cameras: tuple[camera.CameraSpec, ...]
+    reset: Callable[[jax.Array], State]
+    step: Callable[[State, jax.Array], State]
+    expert_plan: Callable[[State], jax.Array]
+
+
+# ---------------------------------------------------------------------------------------------
+# Small pure pieces.
+
+
+def quat_mul_wxyz(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Hamilton product of wxyz quaternions, (..., 4) x (..., 4) -> (..., 4)."""
+    aw, ax, ay, az = jnp.moveaxis(a, -1, 0)
+    bw, bx, by, bz = jnp.moveaxis(b, -1, 0)
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj_wxyz(q: jax.Array) -> jax.Array:
+    """Conjugate (inverse of a unit quaternion), wxyz."""
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
+
+
+def nlerp_wxyz(q0: jax.Array, q1: jax.Array, t: jax.Array) -> jax.Array:
+    """Normalised linear interpolation along the shorter arc; t in [0, 1]."""
+    q1 = jnp.where(jnp.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
+    q = (1.0 - t) * q0 + t * q1
+    return q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-9)
+
+
+def mat_to_quat_wxyz(mat: jax.Array) -> jax.Array:
+    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) wxyz, w >= 0.
+
+    Uses the branch-free "largest diagonal" construction: all four candidate quaternions are
+    formed and the best-conditioned one is selected, so it is exact for every rotation.
+    """
+    m00, m11, m22 = mat[..., 0, 0], mat[..., 1, 1], mat[..., 2, 2]
+    m01, m02, m10 = mat[..., 0, 1], mat[..., 0, 2], mat[..., 1, 0]
+    m12, m20, m21 = mat[..., 1, 2], mat[..., 2, 0], mat[..., 2, 1]
+    cands = jnp.stack(
+        [
+            jnp.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
+            jnp.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
+            jnp.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
+            jnp.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
+        ],
+        axis=-2,
+    )  # (..., 4 candidates, 4)
+    traces = jnp.stack([m00 + m11 + m22, m00, m11, m22], -1)
+    best = jnp.argmax(traces, axis=-1)
+    q = jnp.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
+    q = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+    return jnp.where(q[..., :1] < 0, -q, q)
+
+
+def object_poses(si: scene.SceneInfo, data: mjx.Data) -> jax.Array:
+    """(n_obj, 7) [x, y, z, qx, qy, qz, qw] of every task object."""
+    pos = data.xpos[si.object_body]
+    quat = robot.wxyz_to_xyzw(data.xquat[si.object_body])
+    return jnp.concatenate([pos, quat], axis=-1)
+
+
+def proprio(si: scene.SceneInfo, data: mjx.Data) -> jax.Array:
+    """(2, 8) per arm grasp point [xyz, quat xyzw, openness in [0, 1]]."""
+    pos = data.site_xpos[si.tcp_site]
+    quat = robot.wxyz_to_xyzw(mat_to_quat_wxyz(data.site_xmat[si.tcp_site]))
+    opening = data.qpos[si.arm_qpos_adr[:, 7]] / robot.FINGER_TRAVEL
+    return jnp.concatenate([pos, quat, jnp.clip(opening, 0.0, 1.0)[:, None]], axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class GeomRoles:
+    """Static per-geom lookup tables (numpy, (ngeom,) int32) used to read MJX contacts.
+
+    Attributes:
+      arm: 0 / 1 for the palm and finger geoms of the left / right hand, else -1.
+      finger: 0 / 1 for the left / right finger geom of either hand, else -1.
+      obj: index of the task object a geom belongs to, else -1.
+      table: geom id of the table-top plane.
+    """
+
+    arm: np.ndarray
+    finger: np.ndarray
+    obj: np.ndarray
+    table: int
+
+
+def geom_roles(m: mujoco.MjModel, si: scene.SceneInfo) -> GeomRoles:
+    """Builds the per-geom role tables of a compiled scene."""
+    arm = np.full(m.ngeom, -1, np.int32)
+    finger = np.full(m.ngeom, -1, np.int32)
+    for a in range(2):
+        arm[si.hand_geoms[a]] = a
+        finger[si.hand_geoms[a, 1:]] = (0, 1)
+    seg = si.geom_segment
+    obj = np.where(seg >= 3, seg - 3, -1).astype(np.int32)
+    return GeomRoles(arm=arm, finger=finger, obj=obj, table=int(si.table_geom))
+
+
+def contact_summary(roles: GeomRoles, n_objects: int, data: mjx.Data) -> dict:
+    """Who touches what in ``data`` (signed contact distance below TOUCH_DIST).
+
+    MJX keeps one slot per candidate geom pair; the slots' geom ids are read from the data
+    (they are constants of the model, filled in by the collision pass).
+
+    Returns:
+      dict with hand (2, n) bool (any hand geom touches object j), pinch (2, n) bool (both
+      fingers of hand i touch object j) and table_contacts () float32 (hand-table contacts).
+    """
+    contact = data._impl.contact
+    g1, g2 = contact.geom1, contact.geom2
+    valid = (g1 >= 0) & (g2 >= 0)
+    touching = valid & (contact.dist < TOUCH_DIST)  # (ncon,)
+    arm_t, finger_t, obj_t = (jnp.asarray(t) for t in (roles.arm, roles.finger, roles.obj))
+    g1, g2 = jnp.maximum(g1, 0), jnp.maximum(g2, 0)
+    arms = jnp.arange(2)[:, None, None]  # (2, 1, 1)
+    objs = jnp.arange(n_objects)[None, :, None]  # (1, n, 1)
+    fingers = jnp.arange(2)[:, None, None, None]  # (2, 1, 1, 1)
+
+    def pair(ga, gb):
+        """(2, n, ncon) hand-object slot mask and (2, 2, n, ncon) finger-object mask."""
+        hand = (arm_t[ga] == arms) & (obj_t[gb] == objs)
+        return hand, hand[None] & (finger_t[ga] == fingers)
+
+    hand_a, finger_a = pair(g1, g2)
+    hand_b, finger_b = pair(g2, g1)
+    hand = jnp.any((hand_a | hand_b) & touching, axis=-1)
+    finger = jnp.any((finger_a | finger_b) & touching, axis=-1)  # (2 fingers, 2 arms, n)
+    on_table = ((arm_t[g1] >= 0) & (g2 == roles.table)) | ((arm_t[g2] >= 0) & (g1 == roles.table))
+    return {
+        "hand": hand,
+        "pinch": finger[0] & finger[1],
+        "table_contacts": jnp.sum(on_table & touching).astype(jnp.float32),
+    }
+
+
+def grasp_weld_rows(si: scene.SceneInfo, data: mjx.Data) -> jax.Array:
+    """eq_data rows that weld each hand to each object at their current relative pose.
+
+    MJX's weld residual is ``x1 + R1 @ data[3:6] - (x2 + R2 @ data[0:3])`` for position and
+    the axis part of ``conj(q2) q1 data[6:10]`` for rotation (body 1 = hand, body 2 = object),
+    so anchor 0 on the object, the object origin in hand coordinates and
+    ``relpose = conj(q1) q2`` make the current configuration exactly satisfied.
+
+    Returns:
+      (2, n, neq_data) rows.
+    """
+    nd = mujoco.mjNEQDATA
+    p_h = data.xpos[si.hand_body][:, None]  # (2, 1, 3)
+    r_h = data.xmat[si.hand_body][:, None]  # (2, 1, 3, 3)
+    q_h = data.xquat[si.hand_body][:, None]  # (2, 1, 4)
+    p_o = data.xpos[si.object_body][None]  # (1, n, 3)
+    q_o = data.xquat[si.object_body][None]
+    anchor = jnp.einsum("...ji,...j->...i", r_h, p_o - p_h)  # R_h^T (p_o - p_h)
+    relpose = quat_mul_wxyz(quat_conj_wxyz(q_h), q_o)
+    shape = anchor.shape[:2]
+    return jnp.concatenate(
+        [
+            jnp.zeros(shape + (3,)),
+            anchor,
+            relpose,
+            jnp.ones(shape + (1,)),
+            jnp.zeros(shape + (nd - 11,)),
+        ],
+        axis=-1,
+    )
+
+
+def update_grasp(
+    si: scene.SceneInfo,
+    data: mjx.Data,
+    touch: dict,
+    grasp: jax.Array,
+    rows: jax.Array,
+    closed: jax.Array,
+    mode: str,
+) -> tuple[jax.Array, jax.Array]:
+    """New grasp state and weld rows.
+
+    A weld stays on while its gripper stays commanded closed; a new one starts when a closed
+    gripper touches an object (both fingers in "pinch" mode, any hand geom in "contact" mode)
+    and is frozen at the relative pose of that moment.
+
+    Args:
+      grasp: (2, n) bool current welds; rows: (2, n, neq_data) their eq_data.
+      closed: (2,) bool commanded closed (openness < 0.5).
+
+    Returns:
+      grasp (2, n) bool, rows (2, n, neq_data).
+    """
+    touching = touch["pinch"] if mode == "pinch" else touch["hand"]
+    new_grasp = closed[:, None] & (grasp | touching)
+    starting = new_grasp & ~grasp
+    rows = jnp.where(starting[..., None], grasp_weld_rows(si, data), rows)
+    return new_grasp, rows
+
+
+# ---------------------------------------------------------------------------------------------
+# The generic env.
+
+
+def _check_config(config: ml_collections.ConfigDict) -> int:
+    """Validates timing / observation settings; returns the number of physics substeps."""
+    ratio = config.control_dt / config.physics_dt
+    substeps = int(round(ratio))
+    if substeps < 1 or abs(ratio - substeps) > 1e-6:
+        raise ValueError(
+            "control_dt must be a positive integer multiple of physics_dt, got "
+            f"control_dt={config.control_dt}, physics_dt={config.physics_dt}"
+        )
+    if config.grasp_mode not in ("pinch", "contact"):
+        raise ValueError(f"grasp_mode must be 'pinch' or 'contact', got {config.grasp_mode!r}")
+    if not 1 <= config.num_points <= 16384:
+        raise ValueError(f"num_points must be in [1, 16384], got {config.num_points}")
+    for name in ("crop_lo", "crop_hi"):
+        if len(tuple(config[name])) != 3:
+            raise ValueError(f"{name} must have 3 entries, got {config[name]!r}")
+    if config.max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be >= 1, got {config.max_episode_steps}")
+    return substeps
+
+
+def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
+    """Compiles the scene of ``task`` and returns its env (see the module docstring)."""
+    config = ml_collections.ConfigDict(config)
+    config.lock()
+    substeps = _check_config(config)
+    mj_model, si = scene.build_scene(
+        lambda spec: task.add_objects(spec, config),
+        timestep=config.physics_dt,
+        solver_iterations=config.solver_iterations,
+        ls_iterations=config.ls_iterations,
+    )
+    mjx_model = mjx.put_model(mj_model)
+    roles = geom_roles(mj_model, si)
+    cams = scene.default_cameras(config.camera_width, config.camera_height)
+    ray_origins, ray_dirs = camera.stack_rays(cams)
+    n = si.n_objects
+    grasp_eq_flat = si.grasp_eq.reshape(-1)
+    lo, hi = jnp.asarray(si.reach_lo), jnp.asarray(si.reach_hi)
+    crop_lo, crop_hi = tuple(config.crop_lo), tuple(config.crop_hi)
+
+    def observe(data: mjx.Data, key: jax.Array) -> dict:
+        cloud = camera.point_cloud(
+            mjx_model,
+            data,
+            ray_origins,
+            ray_dirs,
+            key,
+            num_points=config.num_points,
+            crop_lo=crop_lo,
+            crop_hi=crop_hi,
+            geom_segment=si.geom_segment,
+        )
+        return {
+            "points": cloud["points"],
+            "colors": cloud["colors"],
+            "segment": cloud["segment"],
+            "proprio": proprio(si, data),
+            "joint_pos": data.qpos[si.arm_qpos_adr.reshape(-1)],
+            "joint_vel": data.qvel[si.arm_dof_adr.reshape(-1)],
+        }
+
+    def evaluate(data: mjx.Data, info: dict) -> tuple[dict, jax.Array]:
+        touch = contact_summary(roles, n, data)
+        success = task.success(config, si, data, info, touch)
+        metrics = {
+            "success": success.astype(jnp.float32),
+            "table_contacts": touch["table_contacts"],
+        }
+        return metrics, success
+
+    def reset(key: jax.Array) -> State:
+        init_key, instr_key, obs_key, next_key = jax.random.split(key, 4)
+        object_qpos, extra = task.init(init_key, config)
+        qpos = jnp.asarray(si.home_qpos, jnp.float32)
+        for j in range(n):  # static loop over a handful of objects
+            adr = int(si.object_qpos_adr[j])
+            qpos = qpos.at[adr : adr + 7].set(object_qpos[j])
+        data = mjx.make_data(mjx_model).replace(
+            qpos=qpos,
+            mocap_pos=jnp.asarray(si.home_tcp_pos, jnp.float32),
+            mocap_quat=robot.xyzw_to_wxyz(jnp.asarray(si.home_tcp_quat, jnp.float32)),
+            ctrl=jnp.full((mj_model.nu,), robot.FINGER_TRAVEL, jnp.float32),
+        )
+        # Poses and contacts are all a reset needs (observations, success); mjx.step recomputes
+        # everything else from qpos/qvel, and skipping the full forward halves reset's compile.
+        data = mjx.collision(mjx_model, mjx.kinematics(mjx_model, data))
+        info = {
+            "object_pose": object_poses(si, data),
+            "instruction": jax.random.randint(instr_key, (), 0, len(task.instructions)),
+            "step": jnp.int32(0),
+            "grasp": jnp.zeros((2, n), bool),
+            "grasp_eq_data": jnp.asarray(mj_model.eq_data[si.grasp_eq], jnp.float32),
+            "key": next_key,
+            **extra,
+        }
+        metrics, success = evaluate(data, info)
+        return State(
+            data=data,
+            obs=observe(data, obs_key),
+            reward=success.astype(jnp.float32),
+            done=success,
+            metrics=metrics,
+            info=info,
+        )
+
+    def physics(model: mjx.Model, data: mjx.Data, target: jax.Array) -> mjx.Data:
+        """Runs the substeps with mocap targets interpolated from the previous target."""
+        pos0, quat0 = data.mocap_pos, data.mocap_quat
+        pos1, quat1 = target[:, :3], robot.xyzw_to_wxyz(target[:, 3:7])
+
+        def substep(d, k):
+            t = (k + 1.0) / substeps
+            d = d.replace(
+                mocap_pos=pos0 + t * (pos1 - pos0), mocap_quat=nlerp_wxyz(quat0, quat1, t)
+            )
+            return mjx.step(model, d), None
+
+        data, _ = jax.lax.scan(substep, data, jnp.arange(substeps, dtype=jnp.float32))
+        return data
+
+    def step(state: State, action: jax.Array) -> State:
+        action = jnp.asarray(action, jnp.float32)
+        if action.shape != (2, 8):
+            raise ValueError(f"action must have shape (2, 8), got {action.shape}")
+        target = robot.clamp_action(action, lo, hi)
+        closed = target[:, 7] < 0.5
+        data, info = state.data, state.info
+        touch = contact_summary(roles, n, data)
+        grasp, rows = update_grasp(
+            si, data, touch, info["grasp"], info["grasp_eq_data"], closed, config.grasp_mode
+        )
+        if config.friction_grasp_only:
+            grasp = jnp.zeros_like(grasp)
+        eq_active = data.eq_active.at[grasp_eq_flat].set(grasp.reshape(-1))
+        data = data.replace(eq_active=eq_active, ctrl=robot.finger_ctrl(target[:, 7]))
+        model = mjx_model.replace(
+            eq_data=mjx_model.eq_data.at[grasp_eq_flat].set(rows.reshape(-1, rows.shape[-1]))
+        )
+        data = physics(model, data, target)
+        key, obs_key = jax.random.split(info["key"])
+        info = {
+            **info,
+            "object_pose": object_poses(si, data),
+            "step": info["step"] + 1,
+            "grasp": grasp,
+            "grasp_eq_data": rows,
+            "key": key,
+        }
+        metrics, success = evaluate(data, info)
+        return State(
+            data=data,
+            obs=observe(data, obs_key),
+            reward=success.astype(jnp.float32),
+            done=success,
+            metrics=metrics,
+            info=info,
+        )
+
+    def expert_plan(state: State) -> jax.Array:
+        plan = task.expert(config, si, state)
+        return pad_plan(plan, config.max_episode_steps)
+
+    return Env(
+        name=task.name,
+        config=config,
+        mj_model=mj_model,
+        mjx_model=mjx_model,
+        scene=si,
+        instructions=tuple(task.instructions),
+        n_objects=n,
+        tracked_object=task.tracked_object,
+        action_shape=(2, 8),
+        control_dt=float(config.control_dt),
+        max_episode_steps=int(config.max_episode_steps),
+        substeps=substeps,
+        cameras=cams,
+        reset=reset,
+        step=step,
+        expert_plan=expert_plan,
+    )
+
+
+def pad_plan(plan: jax.Array, length: int) -> jax.Array:
+    """(T, 2, 8) -> (length, 2, 8): truncated, or padded by repeating the last action."""
+    index = jnp.minimum(jnp.arange(length), plan.shape[0] - 1)
+    return plan[index]
+
+
+# ---------------------------------------------------------------------------------------------
+# Wrappers.
+
+
+def vmap_env(env: Env) -> Env:
+    """The same env with batched ``reset(keys: (B, 2))`` and ``step(states, actions (B, 2, 8))``."""
+    return dataclasses.replace(
+        env,
+        reset=jax.vmap(env.reset),
+        step=jax.vmap(env.step),
+        expert_plan=jax.vmap(env.expert_plan),
+    )
+
+
+def episode_limit(env: Env, max_steps: int | None = None) -> Env:
+    """Marks episodes ``done`` (and ``info["truncated"]``) once ``info["step"] >= max_steps``.
+
+    ``truncated`` is true only for episodes that hit the limit without success, so
+    ``done & ~truncated`` is a success. Defaults to ``env.max_episode_steps``.
+    """
+    limit = env.max_episode_steps if max_steps is None else int(max_steps)
+    if limit < 1:
+        raise ValueError(f"max_steps must be >= 1, got {limit}")
+
+    def mark(state: State) -> State:
+        out_of_time = state.info["step"] >= limit
+        truncated = out_of_time & ~(state.metrics["success"] > 0.5)
+        return state.replace(
+            done=state.done | out_of_time, info={**state.info, "truncated": truncated}
+        )
+
+    return dataclasses.replace(
+        env,
+        reset=lambda key: mark(env.reset(key)),
+        step=lambda state, action: mark(env.step(state, action)),
+        max_episode_steps=limit,
+    )
+
+
+def tree_any_nan(tree: Any) -> jax.Array:
+    """True if any floating leaf of ``tree`` holds a NaN (handy in tests and rollouts)."""
+    leaves = [
+        jnp.any(jnp.isnan(x))
+        for x in jax.tree.leaves(tree)
+        if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+    ]
+    return jnp.any(jnp.stack(leaves)) if leaves else jnp.array(False)

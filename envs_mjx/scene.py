@@ -1,0 +1,281 @@
+"""The bimanual table-top scene: floor, table, two Panda arms, task objects and cameras.
+
+World frame: x points away from the robots across the table, y to the robots' left, z up.
+The table top is at ``TABLE_TOP_Z``; both arm bases stand on pedestals at table height behind
+the table's back edge, facing +x, the left arm at +y. Tasks add their objects through a callback
+that edits the same ``mujoco.MjSpec``; everything is compiled once into an ``mujoco.MjModel``
+and described by a static ``SceneInfo`` of indices the jitted env code gathers with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+
+import mujoco
+import numpy as np
+
+from envs_mjx import robot
+from envs_mjx.camera import CameraSpec
+
+TABLE_TOP_Z = 0.75
+TABLE_CENTER_XY = (0.52, 0.0)
+TABLE_HALF_XY = (0.40, 0.60)
+ARM_PREFIXES = ("left/", "right/")
+ARM_BASES = ((0.0, 0.30, TABLE_TOP_Z), (0.0, -0.30, TABLE_TOP_Z))
+# Centre of the area where tasks place objects (comfortably inside both arms' reach).
+WORKSPACE_CENTER = (0.45, 0.0)
+# Box the grasp-point targets are clamped to. The lower bound keeps the fingertips (7 mm below
+# the grasp point when the hand points down) just above the table top.
+REACH_LO = (0.15, -0.55, TABLE_TOP_Z + 0.012)
+REACH_HI = (0.85, 0.55, 1.45)
+# Point-cloud crop: the table top region and the space above it, robots' bases excluded.
+CROP_LO = (0.12, -0.60, TABLE_TOP_Z - 0.005)
+CROP_HI = (0.92, 0.60, 1.50)
+# Grasp point orientation with the hand pointing straight down and the fingers sliding along
+# world y (the arms' home orientation), xyzw: a half turn about x.
+DOWN_QUAT = (1.0, 0.0, 0.0, 0.0)
+DUMMY_MATERIAL = "dummy"
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneInfo:
+    """Static indices into the compiled model (numpy, closed over by the jitted code).
+
+    Shapes: A = 2 arms, n = number of task objects.
+    """
+
+    arm_qpos_adr: np.ndarray  # (2, 9) qpos address of 7 arm + 2 finger joints per arm
+    arm_dof_adr: np.ndarray  # (2, 9) dof address of the same joints
+    tcp_site: np.ndarray  # (2,) grasp-point site ids
+    hand_body: np.ndarray  # (2,) ids of the bodies carrying the hands (link 7)
+    mocap_id: np.ndarray  # (2,) mocap index of each arm's target body
+    finger_actuator: np.ndarray  # (2,) actuator ids
+    hand_geoms: np.ndarray  # (2, 3) palm, left finger, right finger geom ids
+    table_geom: int  # the table-top plane the hands collide with
+    object_body: np.ndarray  # (n,) object body ids
+    object_qpos_adr: np.ndarray  # (n,) qpos address of each object's free joint
+    object_dof_adr: np.ndarray  # (n,) dof address of each object's free joint
+    grasp_eq: np.ndarray  # (2, n) equality ids of the hand-object grasp welds
+    geom_segment: np.ndarray  # (ngeom,) int32 entity id per geom
+    home_qpos: np.ndarray  # (nq,) arms at home, fingers open, objects at their spec pose
+    home_tcp_pos: np.ndarray  # (2, 3) grasp point at home
+    home_tcp_quat: np.ndarray  # (2, 4) xyzw grasp point orientation at home
+    reach_lo: np.ndarray  # (2, 3)
+    reach_hi: np.ndarray  # (2, 3)
+
+    @property
+    def n_objects(self) -> int:
+        return int(self.object_body.shape[0])
+
+
+def default_cameras(width: int = 48, height: int = 48) -> tuple[CameraSpec, ...]:
+    """Front, left shoulder, right shoulder and overhead cameras aimed at the workspace."""
+    cx, cy = WORKSPACE_CENTER
+    z = TABLE_TOP_Z
+    return (
+        CameraSpec("front", (1.45, 0.0, z + 0.65), (cx, cy, z + 0.1), fovy=50.0, width=width, height=height),
+        CameraSpec("left_shoulder", (-0.05, 0.65, z + 0.75), (cx + 0.05, cy - 0.1, z), fovy=55.0, width=width, height=height),
+        CameraSpec("right_shoulder", (-0.05, -0.65, z + 0.75), (cx + 0.05, cy + 0.1, z), fovy=55.0, width=width, height=height),
+        CameraSpec("overhead", (cx + 0.05, cy, z + 1.05), (cx + 0.05, cy, z), up=(1.0, 0.0, 0.0), fovy=60.0, width=width, height=height),
+    )
+
+
+def new_spec(timestep: float, solver_iterations: int, ls_iterations: int) -> mujoco.MjSpec:
+    """An empty spec with the simulation options this benchmark uses (radians, Newton)."""
+    spec = mujoco.MjSpec()
+    spec.modelname = "bimanual_panda"
+    spec.compiler.degree = False
+    spec.option.timestep = timestep
+    spec.option.iterations = solver_iterations
+    spec.option.ls_iterations = ls_iterations
+    spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+    # mjx.ray needs at least one material in the model.
+    spec.add_material(name=DUMMY_MATERIAL)
+    return spec
+
+
+def add_table(spec: mujoco.MjSpec) -> None:
+    """Floor, table and two visual pedestals.
+
+    The table is two geoms: a visible box (floor to top) that objects rest on, and an
+    invisible plane at the top that hands and arm links collide with. Plane contacts are far
+    cheaper to compile and run in MJX than box-box ones; the plane is infinite, which matches
+    the table wherever the clamped hand targets can go and acts as the mounting surface behind
+    the table.
+    """
+    world = spec.worldbody
+    world.add_geom(
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[3.0, 3.0, 0.1],
+        rgba=[0.55, 0.55, 0.52, 1.0],
+        contype=robot.BITS.support,
+        conaffinity=0,
+    )
+    world.add_geom(
+        name="table",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=[TABLE_CENTER_XY[0], TABLE_CENTER_XY[1], TABLE_TOP_Z / 2],
+        size=[TABLE_HALF_XY[0], TABLE_HALF_XY[1], TABLE_TOP_Z / 2],
+        rgba=[0.62, 0.47, 0.33, 1.0],
+        contype=robot.BITS.support,
+        conaffinity=0,
+        friction=[0.8, 0.005, 0.0001],
+    )
+    world.add_geom(
+        name="table_plane",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        pos=[TABLE_CENTER_XY[0], TABLE_CENTER_XY[1], TABLE_TOP_Z],
+        size=[TABLE_HALF_XY[0], TABLE_HALF_XY[1], 0.1],
+        rgba=[0.0, 0.0, 0.0, 0.0],  # invisible: cameras see the box
+        contype=robot.BITS.table,
+        conaffinity=0,
+    )
+    for prefix, (bx, by, bz) in zip(ARM_PREFIXES, ARM_BASES, strict=True):
+        world.add_geom(
+            name=f"pedestal_{prefix[:-1]}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=[bx, by, bz / 2],
+            size=[0.09, 0.09, bz / 2],
+            rgba=[0.3, 0.3, 0.32, 1.0],
+            contype=0,
+            conaffinity=0,
+        )
+
+
+def add_grasp_welds(
+    spec: mujoco.MjSpec, arms: Sequence[robot.ArmNames], object_bodies: Sequence[str]
+) -> None:
+    """One inactive weld per (hand, object); the env turns them on when a grasp closes."""
+    for arm in arms:
+        prefix = arm.prefix
+        for name in object_bodies:
+            spec.add_equality(
+                name=f"{prefix}grasp/{name}",
+                type=mujoco.mjtEq.mjEQ_WELD,
+                objtype=mujoco.mjtObj.mjOBJ_BODY,
+                name1=arm.hand_body,
+                name2=name,
+                active=False,
+                solref=[0.02, 1.0],
+                data=np.array([0.0] * 6 + [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]),
+            )
+
+
+def _top_body(m: mujoco.MjModel, body: int) -> int:
+    """The ancestor of ``body`` (non-world) that is a direct child of the world body."""
+    while m.body_parentid[body] != 0:
+        body = m.body_parentid[body]
+    return body
+
+
+def geom_segments(m: mujoco.MjModel, object_bodies: Sequence[int]) -> np.ndarray:
+    """Entity id per geom: 0 background, 1 left arm, 2 right arm, 3 + i object i.
+
+    Returns:
+      (ngeom,) int32.
+    """
+    seg = np.zeros(m.ngeom, np.int32)
+    object_index = {int(b): i for i, b in enumerate(object_bodies)}
+    for g in range(m.ngeom):
+        body = int(m.geom_bodyid[g])
+        # World geoms (the arms' base columns among them) are classified by their name.
+        top = _top_body(m, body) if body != 0 else 0
+        name = m.body(top).name if body != 0 else m.geom(g).name
+        if top in object_index:
+            seg[g] = 3 + object_index[top]
+        elif name.startswith(ARM_PREFIXES[0]):
+            seg[g] = 1
+        elif name.startswith(ARM_PREFIXES[1]):
+            seg[g] = 2
+    return seg
+
+
+def build_scene(
+    add_objects: Callable[[mujoco.MjSpec], Sequence[str]],
+    *,
+    timestep: float = 0.005,
+    solver_iterations: int = 6,
+    ls_iterations: int = 8,
+    arm_kwargs: dict | None = None,
+) -> tuple[mujoco.MjModel, SceneInfo]:
+    """Compiles table, arms and the task's objects; returns the model and its indices.
+
+    Args:
+      add_objects: edits the spec and returns the names of the task's object bodies, each a
+        child of the world body with a free joint, in the order of ``info["object_pose"]``.
+      timestep: physics step (s).
+      solver_iterations, ls_iterations: constraint solver budget (static in MJX).
+      arm_kwargs: extra keyword arguments of ``robot.add_panda_arm`` (gains, damping).
+    """
+    spec = new_spec(timestep, solver_iterations, ls_iterations)
+    add_table(spec)
+    arms = []
+    for prefix, base in zip(ARM_PREFIXES, ARM_BASES, strict=True):
+        arms.append(robot.add_panda_arm(spec, prefix, base, 0.0, **(arm_kwargs or {})))
+    object_names = list(add_objects(spec))
+    add_grasp_welds(spec, arms, object_names)
+    m = spec.compile()
+
+    def jid(name):
+        return m.joint(name).id
+
+    arm_qpos = np.array([[m.jnt_qposadr[jid(j)] for j in arm.joints] for arm in arms])
+    arm_dof = np.array([[m.jnt_dofadr[jid(j)] for j in arm.joints] for arm in arms])
+    object_body = np.array([m.body(n).id for n in object_names], dtype=np.int64)
+    free_joints = []
+    for b in object_body:
+        joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] == b]
+        if len(joints) != 1 or m.jnt_type[joints[0]] != mujoco.mjtJoint.mjJNT_FREE:
+            raise ValueError(f"object body {m.body(b).name!r} needs exactly one free joint")
+        free_joints.append(joints[0])
+    grasp_eq = np.array(
+        [[m.equality(f"{p}grasp/{n}").id for n in object_names] for p in ARM_PREFIXES],
+        dtype=np.int64,
+    ).reshape(2, len(object_names))
+
+    home = m.qpos0.copy()
+    for a in range(2):
+        home[arm_qpos[a, :7]] = robot.PANDA_HOME_QPOS
+        home[arm_qpos[a, 7:]] = robot.FINGER_TRAVEL
+    d = mujoco.MjData(m)
+    d.qpos[:] = home
+    mujoco.mj_kinematics(m, d)
+    tcp_site = np.array([m.site(arm.tcp_site).id for arm in arms])
+    home_tcp_quat = np.zeros((2, 4))
+    for a in range(2):
+        wxyz = np.zeros(4)
+        mujoco.mju_mat2Quat(wxyz, d.site_xmat[tcp_site[a]])
+        home_tcp_quat[a] = np.roll(wxyz, -1)
+    info = SceneInfo(
+        arm_qpos_adr=arm_qpos,
+        arm_dof_adr=arm_dof,
+        tcp_site=tcp_site,
+        hand_body=np.array([m.body(arm.hand_body).id for arm in arms]),
+        mocap_id=np.array([m.body_mocapid[m.body(arm.mocap_body).id] for arm in arms]),
+        finger_actuator=np.array([m.actuator(arm.finger_actuator).id for arm in arms]),
+        hand_geoms=np.array(
+            [[m.geom(n).id for n in (arm.palm_geom, *arm.finger_geoms)] for arm in arms]
+        ),
+        table_geom=int(m.geom("table_plane").id),
+        object_body=object_body,
+        object_qpos_adr=np.array([m.jnt_qposadr[j] for j in free_joints], dtype=np.int64),
+        object_dof_adr=np.array([m.jnt_dofadr[j] for j in free_joints], dtype=np.int64),
+        grasp_eq=grasp_eq,
+        geom_segment=geom_segments(m, object_body),
+        home_qpos=home,
+        home_tcp_pos=d.site_xpos[tcp_site].copy(),
+        home_tcp_quat=home_tcp_quat,
+        reach_lo=np.tile(np.asarray(REACH_LO), (2, 1)),
+        reach_hi=np.tile(np.asarray(REACH_HI), (2, 1)),
+    )
+    return m, info
+
+
+def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
+    """wxyz quaternion of a rotation by ``yaw`` about world z (MjSpec convention)."""
+    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))

@@ -1,0 +1,276 @@
+"""Throughput of an envs_mjx task scene: MJX physics, control steps with point clouds, C MuJoCo.
+
+    python -m experiments.bench_env --task lift_ball --out bench_env.json
+    python -m experiments.bench_env --task lift_tray --batches 1024,4096   # on a GPU
+
+Per batch size B it measures, each compiled once and then timed as the median of
+``--repeats`` runs (``jax.block_until_ready``):
+
+* physics: ``jit(lax.scan(vmap(mjx.step)))`` over ``--physics_steps`` steps of the
+  task's model from reset states (the arms hold their home targets) ->
+  physics steps/s = B * steps / time;
+* control: ``jit(lax.scan(vmap(env.step)))`` over ``--control_steps`` control steps
+  holding the current hand poses, each step = ``env.substeps`` physics steps plus
+  the ray-cast point-cloud observation -> control steps/s (= observations/s)
+  and the physics steps/s that includes;
+* C MuJoCo (``mujoco.rollout``, ``--c_threads`` threads) stepping the same model
+  from the same states with the same controls, in the same run; the ratio
+  C / MJX says how many times faster C MuJoCo is (below 1: MJX is faster).
+
+Compile times (lower + compile) are reported separately. A benchmark, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+
+import jax
+import mujoco
+import mujoco.rollout
+import numpy as np
+from mujoco import mjx
+
+from envs_mjx import registry
+from envs_mjx.rollout import episode_keys
+
+# Controls held constant in the C rollouts: actuators, weld switches, mocap targets.
+C_CONTROL_SPEC = (
+    mujoco.mjtState.mjSTATE_CTRL
+    | mujoco.mjtState.mjSTATE_EQ_ACTIVE
+    | mujoco.mjtState.mjSTATE_MOCAP_POS
+    | mujoco.mjtState.mjSTATE_MOCAP_QUAT
+)
+
+
+def default_task() -> str:
+    return "lift_tray" if "lift_tray" in registry.ALL_TASKS else "lift_ball"
+
+
+def timed_median(run: Callable[[], object], repeats: int) -> float:
+    """Median wall time (s) of ``repeats`` calls of ``run`` (already warmed up)."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(run())
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
+    """AOT-compiles ``jax.jit(fn)`` for ``args``; returns (compiled, seconds)."""
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - start
+
+
+def reset_states(env, batch: int, seed: int):
+    """(B,) batched reset states, computed once outside the timed regions."""
+    keys = episode_keys(jax.random.key(seed), batch)
+    return jax.block_until_ready(jax.jit(jax.vmap(env.reset))(keys))
+
+
+def bench_physics(env, data, steps: int, repeats: int) -> dict:
+    """MJX physics alone: scan of a vmapped ``mjx.step`` over ``steps`` steps."""
+    model = env.mjx_model
+    batched_step = jax.vmap(mjx.step, in_axes=(None, 0))
+
+    def run(data):
+        return jax.lax.scan(lambda d, _: (batched_step(model, d), None), data, length=steps)[0]
+
+    compiled, compile_s = compile_timed(run, data)
+    jax.block_until_ready(compiled(data))  # warm-up
+    seconds = timed_median(lambda: compiled(data), repeats)
+    batch = int(data.qpos.shape[0])
+    return {
+        "compile_s": compile_s,
+        "seconds": seconds,
+        "steps": steps,
+        "physics_steps_per_s": batch * steps / seconds,
+    }
+
+
+def bench_control(env, states, steps: int, repeats: int) -> dict:
+    """Full control steps (substeps + grasp logic + point-cloud observation)."""
+    hold = states.obs["proprio"]  # (B, 2, 8): target = where the hands are
+
+    def run(states, actions):
+        step = jax.vmap(env.step)
+        return jax.lax.scan(lambda s, _: (step(s, actions), None), states, length=steps)[0]
+
+    compiled, compile_s = compile_timed(run, states, hold)
+    jax.block_until_ready(compiled(states, hold))  # warm-up
+    seconds = timed_median(lambda: compiled(states, hold), repeats)
+    batch = int(hold.shape[0])
+    control_per_s = batch * steps / seconds
+    return {
+        "compile_s": compile_s,
+        "seconds": seconds,
+        "steps": steps,
+        "control_steps_per_s": control_per_s,
+        "observations_per_s": control_per_s,
+        "physics_steps_per_s": control_per_s * env.substeps,
+    }
+
+
+def bench_c_mujoco(env, data, steps: int, repeats: int, threads: int) -> dict:
+    """C MuJoCo from the same states: ``mujoco.rollout`` on ``threads`` threads."""
+    model = env.mj_model
+    host_datas = mjx.get_data(model, data)  # one MjData per env
+    full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    initial = np.stack([_get_state(model, d, full) for d in host_datas])  # (B, nstate)
+    control = np.stack([_get_state(model, d, C_CONTROL_SPEC) for d in host_datas])[:, None]
+    workers = [mujoco.MjData(model) for _ in range(threads)]
+
+    def run():
+        return mujoco.rollout.rollout(
+            model, workers, initial, control, control_spec=C_CONTROL_SPEC, nstep=steps
+        )
+
+    state, _ = run()  # warm-up (thread pool, allocations)
+    if not np.isfinite(state).all():
+        raise FloatingPointError("C MuJoCo rollout diverged")
+    seconds = timed_median(run, repeats)
+    return {
+        "seconds": seconds,
+        "steps": steps,
+        "threads": threads,
+        "physics_steps_per_s": len(host_datas) * steps / seconds,
+    }
+
+
+def _get_state(model: mujoco.MjModel, data: mujoco.MjData, spec) -> np.ndarray:
+    out = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, out, spec)
+    return out
+
+
+def run_benchmark(args: argparse.Namespace) -> dict:
+    overrides = {} if args.num_points is None else {"num_points": args.num_points}
+    start = time.perf_counter()
+    env = registry.load(args.task, **overrides)
+    load_s = time.perf_counter() - start
+    backend = jax.default_backend()
+    run_c = args.c_threads > 0 and (backend == "cpu" or args.c_on_accelerator)
+    rows = []
+    for batch in args.batches:
+        states = reset_states(env, batch, args.seed)
+        row = {"batch": batch}
+        row["physics"] = bench_physics(env, states.data, args.physics_steps, args.repeats)
+        row["control"] = bench_control(env, states, args.control_steps, args.repeats)
+        if run_c:
+            row["c_mujoco"] = bench_c_mujoco(
+                env, states.data, args.physics_steps, args.repeats, args.c_threads
+            )
+            row["c_over_mjx"] = (
+                row["c_mujoco"]["physics_steps_per_s"] / row["physics"]["physics_steps_per_s"]
+            )
+        rows.append(row)
+        print_row(row, header=len(rows) == 1)
+    return {
+        "task": env.name,
+        "backend": backend,
+        "device": str(jax.devices()[0]),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "jax_version": jax.__version__,
+        "mujoco_version": mujoco.__version__,
+        "num_points": int(env.config.num_points),
+        "substeps": int(env.substeps),
+        "physics_dt": float(env.mj_model.opt.timestep),
+        "control_dt": float(env.control_dt),
+        "env_load_s": load_s,
+        "rows": rows,
+    }
+
+
+COLUMNS = (
+    ("batch", "{:>6}"),
+    ("mjx phys/s", "{:>12,.0f}"),
+    ("C phys/s", "{:>12}"),
+    ("C/mjx", "{:>7}"),
+    ("ctrl+obs/s", "{:>11,.1f}"),
+    ("phys/s in ctrl", "{:>14,.0f}"),
+    ("compile phys s", "{:>14.1f}"),
+    ("compile ctrl s", "{:>14.1f}"),
+)
+
+
+def print_row(row: dict, header: bool) -> None:
+    """One line of the results table (the header before the first)."""
+    c = row.get("c_mujoco")
+    values = (
+        row["batch"],
+        row["physics"]["physics_steps_per_s"],
+        f"{c['physics_steps_per_s']:,.0f}" if c else "-",
+        f"{row['c_over_mjx']:.2f}" if c else "-",
+        row["control"]["control_steps_per_s"],
+        row["control"]["physics_steps_per_s"],
+        row["physics"]["compile_s"],
+        row["control"]["compile_s"],
+    )
+    if header:
+        print(
+            " | ".join(
+                f"{name:>{len(fmt.format(v))}}"
+                for (name, fmt), v in zip(COLUMNS, values, strict=True)
+            )
+        )
+    print(
+        " | ".join(fmt.format(v) for (_, fmt), v in zip(COLUMNS, values, strict=True)), flush=True
+    )
+
+
+def parse_batches(text: str) -> list[int]:
+    batches = [int(b) for b in text.split(",") if b.strip()]
+    if not batches or min(batches) < 1:
+        raise argparse.ArgumentTypeError(
+            f"--batches wants positive ints like 1,16,64; got {text!r}"
+        )
+    return batches
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--task", default=None, help="default: lift_tray if registered, else lift_ball"
+    )
+    parser.add_argument("--batches", type=parse_batches, default=None,
+                        help="comma-separated batch sizes (default 1,16,64 on CPU, "
+                        "1,64,1024,4096 on an accelerator)")  # fmt: skip
+    parser.add_argument("--physics_steps", type=int, default=100)
+    parser.add_argument("--control_steps", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--num_points", type=int, default=None, help="env override")
+    parser.add_argument("--c_threads", type=int, default=2, help="0 skips C MuJoCo")
+    parser.add_argument("--c_on_accelerator", action="store_true",
+                        help="also run the C MuJoCo baseline when JAX is on a GPU")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="bench_env.json")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    args.task = args.task or default_task()
+    if args.batches is None:
+        args.batches = [1, 16, 64] if jax.default_backend() == "cpu" else [1, 64, 1024, 4096]
+    for name in ("physics_steps", "control_steps", "repeats"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name} must be >= 1")
+    results = run_benchmark(args)
+    results["args"] = {k: v for k, v in vars(args).items()}
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=2)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

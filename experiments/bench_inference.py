@@ -1,0 +1,129 @@
+"""Inference benchmark of the PPI policy: parameters, compile time, latency.
+
+Cases (name: preset, sampler, steps):
+  paper_ddim20   paper-size model, DDIM 20 steps (real-robot setting)
+  paper_ddpm1000 paper-size model, DDPM 1000 steps (the authors' simulation setting; batch 1)
+  simple_ddim5   Simple PPI, DDIM 5 steps
+  cpu_ddim10     the small CPU preset, DDIM 10 steps
+
+Latency is the wall time of one jitted ``sample`` call (scene encoding and the
+whole denoising loop), after compilation, median over repeats, with
+``block_until_ready``. Random weights and random inputs of the real shapes.
+
+Usage:
+  python -m experiments.bench_inference                      # CPU defaults
+  python -m experiments.bench_inference --cases all --out bench_inference_gpu.json
+Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from ppi_jax import policy as policy_lib
+from ppi_jax import presets
+
+CASES = {
+    "paper_ddim20": ("paper", "ddim", 20, (1, 64)),
+    "paper_ddpm1000": ("paper", "ddpm", 1000, (1,)),
+    "simple_ddim5": ("simple", "ddim", 5, (1, 64)),
+    "cpu_ddim10": ("cpu", "ddim", 10, (1, 64)),
+}
+CPU_DEFAULT = ("cpu_ddim10", "simple_ddim5", "paper_ddim20")
+
+
+def bench_case(name, batches, repeats, dtype):
+    preset, sampler, steps, default_batches = CASES[name]
+    cfg = presets.model_config(preset)
+    cfg.dtype = dtype
+    nrm = policy_lib.default_normalizer(cfg)
+    pol = policy_lib.make_policy(cfg, nrm)
+    rows = []
+    params = None
+    for b in batches or default_batches:
+        obs = policy_lib.example_batch(cfg, b, jax.random.PRNGKey(1), with_targets=False)
+        if params is None:
+            params = jax.jit(pol.init)(jax.random.PRNGKey(0), obs)
+            n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
+        fn = jax.jit(lambda p, o, k: pol.sample(p, o, k, sampler=sampler, steps=steps))  # noqa: B023
+        t0 = time.perf_counter()
+        compiled = fn.lower(params, obs, jax.random.PRNGKey(2)).compile()
+        compile_s = time.perf_counter() - t0
+        jax.block_until_ready(compiled(params, obs, jax.random.PRNGKey(3)))  # warm-up
+        times = []
+        for r in range(repeats):
+            t0 = time.perf_counter()
+            out = compiled(params, obs, jax.random.PRNGKey(10 + r))
+            jax.block_until_ready(out)
+            times.append(time.perf_counter() - t0)
+            if sum(times) > 60:  # keep slow cases bounded
+                break
+        med = statistics.median(times)
+        rows.append(
+            dict(
+                case=name,
+                preset=preset,
+                sampler=sampler,
+                steps=steps,
+                batch=b,
+                params=n_params,
+                compile_s=round(compile_s, 2),
+                latency_ms=round(med * 1e3, 2),
+                per_step_ms=round(med * 1e3 / (1000 if sampler == "ddpm" else steps), 3),
+                samples_per_s=round(b / med, 1),
+                repeats=len(times),
+            )
+        )
+        print(_fmt(rows[-1]), flush=True)
+    return rows
+
+
+HEADER = ("case", "batch", "params", "compile_s", "latency_ms", "per_step_ms", "samples_per_s")
+
+
+def _fmt(row):
+    return " | ".join(str(row[h]) for h in HEADER)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", default=None, help="comma list, or 'all' (default: CPU-sized set on CPU)")
+    ap.add_argument("--batches", default=None, help="comma list overriding each case's batches")
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    ap.add_argument("--out", default="bench_inference.json")
+    args = ap.parse_args(argv)
+    backend = jax.default_backend()
+    if args.cases == "all":
+        cases = list(CASES)
+    elif args.cases:
+        cases = args.cases.split(",")
+    else:
+        cases = list(CASES) if backend == "gpu" else list(CPU_DEFAULT)
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        raise SystemExit(f"unknown cases {unknown}; valid: {list(CASES)}")
+    batches = tuple(int(b) for b in args.batches.split(",")) if args.batches else None
+    device = jax.devices()[0]
+    machine = f"{device.device_kind} ({backend}), {platform.processor() or platform.machine()}"
+    print(f"# machine: {machine}; jax {jax.__version__}; dtype {args.dtype}")
+    print(" | ".join(HEADER))
+    rows = []
+    for c in cases:
+        rows += bench_case(c, batches, args.repeats, args.dtype)
+    result = dict(machine=machine, jax=jax.__version__, dtype=args.dtype, rows=rows)
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"# wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

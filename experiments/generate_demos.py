@@ -1,0 +1,69 @@
+"""Generates scripted-expert demonstrations of an envs_mjx task into a zarr store.
+
+    python -m experiments.generate_demos --task lift_ball --episodes 100 --out data/lift_ball.zarr
+
+Attempts run in vmapped batches; only successful episodes are stored (see
+envs_mjx/demos.py for the layout and the truncation rule). The same command
+gives bit-identical arrays. An existing store is never overwritten without
+--overwrite; a store left by an interrupted run with the same settings is
+resumed automatically (re-run the same command).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from envs_mjx import demos, registry
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", required=True, help=f"one of {', '.join(registry.ALL_TASKS)}")
+    parser.add_argument("--episodes", type=int, required=True, help="successful episodes wanted")
+    parser.add_argument("--out", required=True, help="path of the zarr store (a directory)")
+    parser.add_argument("--seed", type=int, default=0, help="attempt i uses fold_in(key(seed), i)")
+    parser.add_argument("--batch", type=int, default=16, help="attempts rolled out together")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    parser.add_argument("--num_points", type=int, default=None, help="points per cloud (env)")
+    parser.add_argument(
+        "--settle_steps", type=int, default=10, help="frames kept after the first success"
+    )
+    parser.add_argument(
+        "--max_attempts", type=int, default=None, help="give up after this many attempts"
+    )
+    parser.add_argument("--no_progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    overrides = {} if args.num_points is None else {"num_points": args.num_points}
+    env = registry.load(args.task, **overrides)
+    try:
+        summary = demos.generate_demos(
+            env,
+            args.out,
+            args.episodes,
+            seed=args.seed,
+            batch=args.batch,
+            overwrite=args.overwrite,
+            settle_steps=args.settle_steps,
+            max_attempts=args.max_attempts,
+            progress=not args.no_progress,
+        )
+    except FileExistsError as error:  # an existing store: say why, no traceback
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if not summary["complete"]:
+        print(
+            f"stopped after {summary['attempts']} attempts with {summary['num_episodes']} of "
+            f"{args.episodes} episodes (raise --max_attempts to continue)",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

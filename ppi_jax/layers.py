@@ -1,0 +1,377 @@
+"""Flax Linen building blocks of the PPI denoising transformer.
+
+Post-LayerNorm residual blocks (``LayerNorm(x + f(x))``) as in the authors'
+code, dropout 0 (so no dropout layers at all), AdaLN ("FiLM") conditioning on
+the denoising step + proprioception, and attention whose queries and keys are
+rotated by their 3D positions (``ppi_jax.rotary``) so that logits depend only
+on relative positions.
+
+All modules take an optional compute ``dtype`` (e.g. ``jnp.bfloat16``);
+parameters stay float32.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import einops
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ppi_jax import rotary
+
+Dtype = Any
+
+
+def sinusoidal_embedding(x: jax.Array, dim: int, max_period: float = 10000.0) -> jax.Array:
+    """Sinusoidal embedding of scalars (denoising steps, token indices).
+
+    ``emb = [sin(x f_0), ..., sin(x f_{h-1}), cos(x f_0), ..., cos(x f_{h-1})]`` with
+    ``h = dim / 2`` and ``f_k = max_period ** (-k / h)``, so ``emb(a) . emb(b)``
+    depends only on ``a - b``.
+
+    Args:
+      x: (...,) float or int values.
+      dim: even embedding size >= 2.
+      max_period: period of the slowest frequency, times 2 pi.
+
+    Returns:
+      (..., dim) float32.
+    """
+    if not isinstance(dim, int) or dim < 2 or dim % 2:
+        raise ValueError(f"sinusoidal embedding dim must be an even int >= 2, got {dim!r}")
+    if max_period <= 0:
+        raise ValueError(f"max_period must be > 0, got {max_period}")
+    half = dim // 2
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    angles = jnp.asarray(x, jnp.float32)[..., None] * freqs
+    return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+def _check_tokens(x: jax.Array, width: int, name: str) -> None:
+    """Raises ValueError unless ``x`` is a non-empty (B, L, width) array."""
+    if x.ndim != 3:
+        raise ValueError(f"{name} must have shape (B, L, {width}), got {x.shape}")
+    if x.shape[-1] != width:
+        raise ValueError(f"{name} feature dim must equal width={width}, got {x.shape}")
+    if 0 in x.shape:
+        raise ValueError(f"{name} has a zero-length dimension: {x.shape}")
+
+
+def _check_positions(pos: jax.Array, tokens: jax.Array, name: str) -> None:
+    """Raises ValueError unless ``pos`` is (B, L, 3) matching ``tokens`` (B, L, D)."""
+    expected = (*tokens.shape[:2], 3)
+    if pos.shape != expected:
+        raise ValueError(f"{name} must have shape {expected}, got {pos.shape}")
+
+
+class AdaLN(nn.Module):
+    """Adaptive affine modulation ``x * (1 + scale) + shift`` from a condition.
+
+    The projection is zero-initialised, so at init the module is the identity
+    and conditioning is learned as a perturbation of an unconditioned net.
+    """
+
+    width: int
+    dtype: Dtype | None = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
+        """x: (B, L, width), cond: (B, C) -> (B, L, width)."""
+        _check_tokens(x, self.width, "AdaLN input")
+        if cond.ndim != 2 or cond.shape[0] != x.shape[0]:
+            raise ValueError(f"cond must have shape ({x.shape[0]}, C), got {cond.shape}")
+        modulation = nn.Dense(
+            2 * self.width,
+            kernel_init=nn.initializers.zeros,
+            bias_init=nn.initializers.zeros,
+            dtype=self.dtype,
+            name="modulation",
+        )(nn.silu(cond))
+        scale, shift = jnp.split(modulation[:, None, :], 2, axis=-1)
+        return x * (1 + scale) + shift
+
+
+class FeedForward(nn.Module):
+    """Post-LN feed-forward block ``LayerNorm(x + W2 relu(W1 AdaLN(x)))``."""
+
+    width: int
+    hidden: int
+    use_adaln: bool = True
+    dtype: Dtype | None = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array, cond: jax.Array | None = None) -> jax.Array:
+        """x: (B, L, width), cond: (B, C) or None -> (B, L, width)."""
+        _check_tokens(x, self.width, "FeedForward input")
+        if self.hidden < 1:
+            raise ValueError(f"FeedForward hidden must be >= 1, got {self.hidden}")
+        h = x
+        if self.use_adaln and cond is not None:
+            h = AdaLN(self.width, dtype=self.dtype, name="adaln")(x, cond)
+        h = nn.Dense(self.hidden, dtype=self.dtype, name="dense_in")(h)
+        h = nn.Dense(self.width, dtype=self.dtype, name="dense_out")(nn.relu(h))
+        return nn.LayerNorm(dtype=self.dtype, name="norm")(x + h)
+
+
+class RelativeAttention(nn.Module):
+    """Multi-head attention with rotary 3D positions and a post-LN residual.
+
+    ``context=None`` is self-attention: keys and values come from the
+    (AdaLN-modulated) query tokens and their positions are ``query_pos``.
+    Positions are optional (both or neither): without them no rotary encoding
+    is applied (the language-token cross-attention).
+
+    Attention runs through ``jax.nn.dot_product_attention`` with
+    ``implementation=attention_implementation``; in jax 0.10 ``None`` means the
+    XLA path on every backend, ``"cudnn"`` asks for the fused cuDNN kernel
+    (GPU, float16/bfloat16, head dim a multiple of 8).
+    """
+
+    width: int
+    num_heads: int
+    use_adaln: bool = True
+    dtype: Dtype | None = None
+    attention_implementation: str | None = None
+
+    def setup(self):
+        if self.width < 1 or self.num_heads < 1:
+            raise ValueError(
+                f"width and num_heads must be >= 1, got width={self.width}, "
+                f"num_heads={self.num_heads}"
+            )
+        if self.width % self.num_heads:
+            raise ValueError(f"width={self.width} must be divisible by num_heads={self.num_heads}")
+        if (self.width // self.num_heads) % 2:
+            raise ValueError(
+                f"head dim width/num_heads={self.width // self.num_heads} must be even so "
+                "rotary pairs stay inside one head"
+            )
+        self.adaln = AdaLN(self.width, dtype=self.dtype)
+        self.q_proj = nn.Dense(self.width, dtype=self.dtype)
+        self.k_proj = nn.Dense(self.width, dtype=self.dtype)
+        self.v_proj = nn.Dense(self.width, dtype=self.dtype)
+        self.out_proj = nn.Dense(self.width, dtype=self.dtype)
+        self.norm = nn.LayerNorm(dtype=self.dtype)
+
+    def _heads(self, query, context, query_pos, context_pos, cond, context_mask):
+        """Shared front end of ``__call__`` and ``attention_weights``.
+
+        Returns:
+          q: (B, Lq, H, Dh), k and v: (B, Lk, H, Dh), mask: (B, 1, 1, Lk) bool or None.
+        """
+        _check_tokens(query, self.width, "query")
+        if (query_pos is None) != (context_pos is None) and context is not None:
+            raise ValueError(
+                "query_pos and context_pos must be given together or both be None, got "
+                f"query_pos={'None' if query_pos is None else query_pos.shape}, "
+                f"context_pos={'None' if context_pos is None else context_pos.shape}"
+            )
+        if context is None and context_pos is not None:
+            raise ValueError(
+                "self-attention (context=None) takes its positions from query_pos; "
+                "context_pos must be None"
+            )
+        if cond is not None and self.use_adaln:
+            h = self.adaln(query, cond)
+        else:
+            h = query
+        if context is None:
+            context, context_pos = h, query_pos
+        _check_tokens(context, self.width, "context")
+        if context.shape[0] != query.shape[0]:
+            raise ValueError(
+                f"query and context batch sizes differ: {query.shape} vs {context.shape}"
+            )
+        q = self.q_proj(h)
+        k = self.k_proj(context)
+        v = self.v_proj(context)
+        if query_pos is not None:
+            _check_positions(query_pos, query, "query_pos")
+            _check_positions(context_pos, context, "context_pos")
+            # Rotate over the full width before the head split (REFERENCE.md §2).
+            q = rotary.apply_rotary(q, *rotary.rotary_cos_sin(query_pos, self.width))
+            k = rotary.apply_rotary(k, *rotary.rotary_cos_sin(context_pos, self.width))
+        split = lambda t: einops.rearrange(t, "b l (h d) -> b l h d", h=self.num_heads)
+        mask = None
+        if context_mask is not None:
+            expected = context.shape[:2]
+            if context_mask.shape != expected:
+                raise ValueError(
+                    f"context_mask must have shape {expected}, got {context_mask.shape}"
+                )
+            mask = context_mask.astype(bool)[:, None, None, :]
+        return split(q), split(k), split(v), mask
+
+    def __call__(
+        self,
+        query: jax.Array,
+        context: jax.Array | None = None,
+        query_pos: jax.Array | None = None,
+        context_pos: jax.Array | None = None,
+        cond: jax.Array | None = None,
+        context_mask: jax.Array | None = None,
+    ) -> jax.Array:
+        """Attends ``query`` tokens to ``context`` tokens (or to themselves).
+
+        Args:
+          query: (B, Lq, D) with D == width.
+          context: (B, Lk, D) or None for self-attention.
+          query_pos: (B, Lq, 3) or None.
+          context_pos: (B, Lk, 3) or None (None for self-attention).
+          cond: (B, C) AdaLN condition or None.
+          context_mask: (B, Lk) bool, True = attend; None attends to all.
+            A query whose context is entirely masked gets uniform weights.
+
+        Returns:
+          (B, Lq, D): ``LayerNorm(query + W_o attention)``.
+        """
+        q, k, v, mask = self._heads(query, context, query_pos, context_pos, cond, context_mask)
+        attended = jax.nn.dot_product_attention(
+            q, k, v, mask=mask, implementation=self.attention_implementation
+        )
+        attended = einops.rearrange(attended, "b l h d -> b l (h d)")
+        return self.norm(query + self.out_proj(attended))
+
+    def attention_weights(
+        self,
+        query: jax.Array,
+        context: jax.Array | None = None,
+        query_pos: jax.Array | None = None,
+        context_pos: jax.Array | None = None,
+        cond: jax.Array | None = None,
+        context_mask: jax.Array | None = None,
+    ) -> jax.Array:
+        """Softmax attention weights of ``__call__`` (same arguments).
+
+        Use with ``module.apply(variables, ..., method="attention_weights")``.
+
+        Returns:
+          (B, H, Lq, Lk) float32, rows sum to one.
+        """
+        q, k, _, mask = self._heads(query, context, query_pos, context_pos, cond, context_mask)
+        logits = jnp.einsum(
+            "bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32
+        ) / math.sqrt(q.shape[-1])
+        if mask is not None:
+            # A finite fill (not -inf) keeps fully masked rows finite, as XLA's path does.
+            logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+        return jax.nn.softmax(logits, axis=-1)
+
+
+class AttentionBlock(nn.Module):
+    """One (self- or cross-) ``RelativeAttention`` layer followed by a ``FeedForward``."""
+
+    width: int
+    num_heads: int
+    ffn_hidden: int
+    use_adaln: bool = True
+    dtype: Dtype | None = None
+    attention_implementation: str | None = None
+
+    @nn.compact
+    def __call__(
+        self,
+        x: jax.Array,
+        x_pos: jax.Array | None,
+        cond: jax.Array | None,
+        context: jax.Array | None = None,
+        context_pos: jax.Array | None = None,
+        context_mask: jax.Array | None = None,
+    ) -> jax.Array:
+        """x: (B, L, D), x_pos: (B, L, 3) or None, cond: (B, C) or None,
+        context: (B, Lk, D) or None (self-attention), context_pos: (B, Lk, 3) or None,
+        context_mask: (B, Lk) bool or None (for self-attention it masks the L tokens
+        as keys) -> (B, L, D)."""
+        x = RelativeAttention(
+            self.width,
+            self.num_heads,
+            use_adaln=self.use_adaln,
+            dtype=self.dtype,
+            attention_implementation=self.attention_implementation,
+            name="attention",
+        )(x, context, x_pos, context_pos, cond, context_mask)
+        return FeedForward(
+            self.width, self.ffn_hidden, use_adaln=self.use_adaln, dtype=self.dtype, name="ffn"
+        )(x, cond)
+
+
+class _ScannedBlock(nn.Module):
+    """``AttentionBlock`` with the ``(carry, x) -> (carry, y)`` signature of ``nn.scan``."""
+
+    width: int
+    num_heads: int
+    ffn_hidden: int
+    use_adaln: bool
+    dtype: Dtype | None
+    attention_implementation: str | None
+
+    @nn.compact
+    def __call__(self, x, x_pos, cond, mask):
+        block = AttentionBlock(
+            self.width,
+            self.num_heads,
+            self.ffn_hidden,
+            use_adaln=self.use_adaln,
+            dtype=self.dtype,
+            attention_implementation=self.attention_implementation,
+            name="block",
+        )
+        return block(x, x_pos, cond, context_mask=mask), None
+
+
+class AttentionStack(nn.Module):
+    """``num_layers`` self-attention ``AttentionBlock`` s over the same tokens.
+
+    The layers run under ``nn.scan`` (parameters stacked on a leading layer
+    axis: ``params["layers"]["block"][...]`` has shape ``(num_layers, ...)``),
+    so the block is traced and compiled once whatever the depth. Measured with
+    ``jit(...).lower().compile()`` on the shared 2-core CPU box (width 64, 4
+    heads, B=2, L=16; noisy, other jobs running): at 4 layers scan and an
+    unrolled Python loop are within noise (forward ~1-2 s, gradient ~2-5 s);
+    at 12 layers the scan's forward compile stayed ~1-2.5 s while the loop's
+    grew to ~5-7.5 s, so the layers are scanned. ``remat=True`` recomputes
+    each layer's activations in the backward pass instead of storing them.
+    """
+
+    num_layers: int
+    width: int
+    num_heads: int
+    ffn_hidden: int
+    use_adaln: bool = True
+    dtype: Dtype | None = None
+    attention_implementation: str | None = None
+    remat: bool = False
+
+    @nn.compact
+    def __call__(
+        self,
+        x: jax.Array,
+        x_pos: jax.Array | None,
+        cond: jax.Array | None,
+        mask: jax.Array | None = None,
+    ) -> jax.Array:
+        """x: (B, L, D), x_pos: (B, L, 3) or None, cond: (B, C) or None,
+        mask: (B, L) bool key mask or None -> (B, L, D)."""
+        if self.num_layers < 1:
+            raise ValueError(f"AttentionStack num_layers must be >= 1, got {self.num_layers}")
+        block_cls = nn.remat(_ScannedBlock) if self.remat else _ScannedBlock
+        scanned = nn.scan(
+            block_cls,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=(nn.broadcast, nn.broadcast, nn.broadcast),
+            length=self.num_layers,
+        )
+        x, _ = scanned(
+            self.width,
+            self.num_heads,
+            self.ffn_hidden,
+            self.use_adaln,
+            self.dtype,
+            self.attention_implementation,
+            name="layers",
+        )(x, x_pos, cond, mask)
+        return x

@@ -1,0 +1,410 @@
+"""Parameter-free point-cloud operations: crop, sampling, FPS, ball query, kNN.
+
+Everything here is jittable with static shapes and batched over a leading ``B``
+axis (except :func:`sample_valid`, which is per cloud; ``vmap`` it). Indices are
+int32 and always in range, so gathers never read padding garbage.
+
+Distances are computed as ``sum((p - c)^2)`` rather than the matmul expansion
+``|p|^2 + |c|^2 - 2 p.c``: the expansion is cheaper but cancels catastrophically
+for nearby points, which would make radius tests (and FPS ties) depend on where
+the cloud sits in space. XLA fuses the difference, square and sum, so the
+(B, M, N, 3) difference tensor is never materialised.
+"""
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+# Scores of points that must never win a top_k / argmax against real candidates.
+_NEG = -jnp.inf
+
+
+def _check_points(name: str, x: jnp.ndarray, batched: bool = True) -> None:
+    ndim = 3 if batched else 2
+    expected = "(B, N, 3)" if batched else "(N, 3)"
+    if x.ndim != ndim or x.shape[-1] != 3:
+        raise ValueError(f"{name}: expected shape {expected}, got {tuple(x.shape)}")
+
+
+def _check_valid(valid, xyz: jnp.ndarray) -> jnp.ndarray:
+    """Default ``valid`` to all-true; check it is (B, N)."""
+    if valid is None:
+        return jnp.ones(xyz.shape[:2], bool)
+    valid = jnp.asarray(valid)
+    if valid.shape != xyz.shape[:2]:
+        raise ValueError(f"valid: expected shape {xyz.shape[:2]}, got {tuple(valid.shape)}")
+    return valid.astype(bool)
+
+
+def _check_positive_int(name: str, value) -> None:
+    if not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name}: expected a positive Python int, got {value!r}")
+
+
+def crop_mask(points: jnp.ndarray, lo, hi) -> jnp.ndarray:
+    """Points inside the closed axis-aligned box ``lo <= p <= hi``.
+
+    Args:
+      points: (..., N, 3).
+      lo, hi: (3,) box corners (or anything broadcastable to ``points``).
+    Returns:
+      (..., N) bool.
+    """
+    points = jnp.asarray(points)
+    if points.ndim < 2 or points.shape[-1] != 3:
+        raise ValueError(f"points: expected shape (..., N, 3), got {tuple(points.shape)}")
+    lo, hi = jnp.asarray(lo), jnp.asarray(hi)
+    return jnp.all((points >= lo) & (points <= hi), axis=-1)
+
+
+def sample_valid(key: jax.Array, valid: jnp.ndarray, num: int) -> jnp.ndarray:
+    """Uniformly sample ``num`` indices of the valid entries of one cloud.
+
+    With ``V`` valid entries: if ``V >= num`` the result is a uniformly random
+    ``num``-subset without replacement, in random order. If ``0 < V < num`` every
+    valid index appears once and the remaining ``num - V`` slots are drawn
+    uniformly with replacement from the valid ones (so no valid point is lost).
+    If ``V == 0`` the result is all zeros.
+
+    Random scores + one ``lax.top_k`` give the random subset with no
+    data-dependent shapes.
+
+    Args:
+      key: PRNG key.
+      valid: (N,) bool.
+      num: number of indices (static).
+    Returns:
+      (num,) int32 indices into ``valid``.
+    """
+    valid = jnp.asarray(valid)
+    if valid.ndim != 1:
+        raise ValueError(f"valid: expected shape (N,), got {tuple(valid.shape)}")
+    _check_positive_int("num", num)
+    n = valid.shape[0]
+    valid = valid.astype(bool)
+    perm_key, fill_key = jax.random.split(key)
+    # Valid entries score in [0, 1), invalid ones -1: top_k returns a random
+    # permutation of the valid entries first.
+    scores = jnp.where(valid, jax.random.uniform(perm_key, (n,)), -1.0)
+    k = min(num, n)
+    _, perm = lax.top_k(scores, k)
+    num_valid = jnp.sum(valid, dtype=jnp.int32)
+    slot = jnp.arange(num, dtype=jnp.int32)
+    # Slots past the valid count re-use a uniformly random earlier (valid) slot.
+    filler = jnp.floor(jax.random.uniform(fill_key, (num,)) * num_valid).astype(jnp.int32)
+    filler = jnp.clip(filler, 0, jnp.maximum(num_valid - 1, 0))
+    src = jnp.where(slot < num_valid, slot, filler)
+    # src < min(num_valid, num) <= k, so it indexes perm in range.
+    idx = perm[jnp.minimum(src, k - 1)].astype(jnp.int32)
+    return jnp.where(num_valid > 0, idx, jnp.zeros_like(idx))
+
+
+def gather_points(x: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
+    """Batched gather along axis 1: ``out[b, ...] = x[b, idx[b, ...]]``.
+
+    Args:
+      x: (B, N, *F).
+      idx: (B, *I) integer indices in [0, N).
+    Returns:
+      (B, *I, *F).
+    """
+    x, idx = jnp.asarray(x), jnp.asarray(idx)
+    if x.ndim < 2 or idx.ndim < 1 or x.shape[0] != idx.shape[0]:
+        raise ValueError(
+            f"gather_points: expected x (B, N, ...) and idx (B, ...) with equal B, "
+            f"got {tuple(x.shape)} and {tuple(idx.shape)}"
+        )
+    return jax.vmap(lambda xb, ib: xb[ib])(x, idx)
+
+
+def squared_distances(points: jnp.ndarray, centers: jnp.ndarray) -> jnp.ndarray:
+    """Pairwise squared distances.
+
+    Args:
+      points: (B, N, 3).
+      centers: (B, M, 3).
+    Returns:
+      (B, M, N) with ``out[b, m, n] = |centers[b, m] - points[b, n]|^2``.
+    """
+    diff = centers[:, :, None, :] - points[:, None, :, :]
+    return jnp.sum(diff * diff, axis=-1)
+
+
+def farthest_point_sample(
+    xyz: jnp.ndarray,
+    num_samples: int,
+    *,
+    key: jax.Array | None = None,
+    valid: jnp.ndarray | None = None,
+) -> jnp.ndarray:
+    """Farthest point sampling.
+
+    The first index is the first valid one (0 when ``valid`` is None) if ``key``
+    is None, else a uniformly random valid index per cloud. Each next index
+    maximises the squared distance to the nearest already-chosen point; ties go
+    to the lowest index. Invalid points are never chosen while a valid one is
+    left; already-chosen points are never chosen again while an unchosen valid
+    one is left (this only matters for duplicate coordinates), so the indices
+    are distinct whenever ``num_samples <= V``. Once the valid points are
+    exhausted, the lowest-index valid point repeats.
+
+    The loop carries the running min-distance (B, N), so one iteration costs
+    O(B N) and no (N, N) matrix is ever formed. The number of iterations is
+    ``num_samples``, sequential by nature.
+
+    Args:
+      xyz: (B, N, 3).
+      num_samples: number of points to pick (static).
+      key: optional PRNG key for a random start.
+      valid: optional (B, N) bool.
+    Returns:
+      (B, num_samples) int32 indices into axis 1 of ``xyz``.
+    """
+    xyz = jnp.asarray(xyz)
+    _check_points("xyz", xyz)
+    _check_positive_int("num_samples", num_samples)
+    valid = _check_valid(valid, xyz)
+    batch = xyz.shape[0]
+    if key is None:
+        # First valid index: 0 when every point is valid (or none is).
+        start = jnp.argmax(valid, axis=-1).astype(jnp.int32)
+    else:
+        keys = jax.random.split(key, batch)
+        start = jax.vmap(lambda k, v: sample_valid(k, v, 1)[0])(keys, valid)
+
+    # Sentinels below any real distance (>= 0): chosen points score -1, invalid
+    # ones -2, so argmax prefers unchosen valid > chosen valid > invalid, and
+    # minimum() with a distance keeps a sentinel.
+    dist_dtype = jnp.promote_types(xyz.dtype, jnp.float32)
+    min_dist = jnp.where(valid, jnp.inf, -2.0).astype(dist_dtype)
+    chosen_mark = jnp.where(valid, -1.0, -2.0).astype(dist_dtype)
+    point_idx = jnp.arange(xyz.shape[1], dtype=jnp.int32)
+    batch_idx = jnp.arange(batch)
+
+    def body(i, carry):
+        indices, min_dist, last = carry
+        last_xyz = xyz[batch_idx, last]
+        diff = xyz - last_xyz[:, None, :]
+        dist = jnp.sum(diff * diff, axis=-1).astype(dist_dtype)
+        # Marking `last` as chosen here (not by a scatter after the argmax)
+        # keeps the whole update one elementwise pass feeding the argmax, which
+        # XLA fuses: on GPU an iteration is a handful of tiny kernels, and the
+        # loop's cost is their launch latency times num_samples.
+        is_last = point_idx[None, :] == last[:, None]
+        min_dist = jnp.where(is_last, chosen_mark, jnp.minimum(min_dist, dist))
+        nxt = jnp.argmax(min_dist, axis=-1).astype(jnp.int32)
+        return indices.at[:, i].set(nxt), min_dist, nxt
+
+    indices = jnp.zeros((batch, num_samples), jnp.int32).at[:, 0].set(start)
+    indices, _, _ = lax.fori_loop(1, num_samples, body, (indices, min_dist, start))
+    return indices
+
+
+def _pad_last(x: jnp.ndarray, size: int) -> jnp.ndarray:
+    """Zero-pad the last axis of ``x`` up to ``size`` (no-op if already there)."""
+    extra = size - x.shape[-1]
+    if extra <= 0:
+        return x
+    return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, extra)])
+
+
+def _ball_query_block(xyz, centers, center_idx, valid, radius_sq, nsample):
+    """Ball query for one block of centres; see :func:`ball_query`.
+
+    xyz (B, N, 3), centers (B, Mc, 3), center_idx (B, Mc) or None, valid (B, N).
+    Returns (B, Mc, nsample) int32.
+    """
+    n = xyz.shape[1]
+    d2 = squared_distances(xyz, centers)
+    point_idx = jnp.arange(n, dtype=jnp.int32)
+    in_ball = (d2 < radius_sq) & valid[:, None, :]
+    # Index score: in-ball points score N - n >= 1, so top_k lists them in index
+    # order. It is float so that, without center_idx, points outside the ball can
+    # score -1 - d2 < 0: if the ball is empty, slot 0 becomes the nearest point.
+    index_score = (n - point_idx).astype(jnp.float32)
+    if center_idx is None:
+        outside = jnp.where(valid[:, None, :], -1.0 - d2, _NEG)
+        score = jnp.where(in_ball, index_score, outside)
+        k = min(nsample, n)
+        top = _pad_last(lax.top_k(score, k)[1].astype(jnp.int32), nsample)
+        count = jnp.sum(in_ball, axis=-1, dtype=jnp.int32)
+        slot = jnp.arange(nsample, dtype=jnp.int32)
+        # Pad with the first found index (or the nearest point if none found).
+        return jnp.where(slot < count[..., None], top, top[..., :1])
+
+    is_center = point_idx == center_idx[..., None]
+    others = in_ball & ~is_center
+    if nsample == 1:
+        return center_idx[..., None].astype(jnp.int32)
+    k = min(nsample - 1, n)
+    score = jnp.where(others, index_score, _NEG)
+    top = _pad_last(lax.top_k(score, k)[1].astype(jnp.int32), nsample - 1)
+    count = jnp.sum(others, axis=-1, dtype=jnp.int32)
+    slot = jnp.arange(nsample - 1, dtype=jnp.int32)
+    center = center_idx[..., None].astype(jnp.int32)
+    rest = jnp.where(slot < count[..., None], top, center)
+    return jnp.concatenate([center, rest], axis=-1)
+
+
+def _map_over_center_chunks(fn, centers, extras, chunk_size):
+    """Apply ``fn(centers_chunk, *extras_chunks)`` to chunks of axis 1 sequentially.
+
+    centers (B, M, ...), extras: arrays (B, M, ...) or None. M is padded to a
+    multiple of ``chunk_size`` (padding rows are computed and dropped). Returns the
+    (B, M, ...) concatenation.
+    """
+    batch, m = centers.shape[:2]
+    num_chunks = -(-m // chunk_size)
+    padded = num_chunks * chunk_size
+
+    def split(x):
+        if x is None:
+            return None
+        x = jnp.pad(x, [(0, 0), (0, padded - m)] + [(0, 0)] * (x.ndim - 2))
+        x = x.reshape((batch, num_chunks, chunk_size) + x.shape[2:])
+        return jnp.moveaxis(x, 1, 0)
+
+    chunks = (split(centers),) + tuple(split(e) for e in extras)
+    out = lax.map(lambda args: fn(*args), chunks)
+    out = jnp.moveaxis(out, 0, 1)
+    out = out.reshape((batch, padded) + out.shape[3:])
+    return out[:, :m]
+
+
+def ball_query(
+    xyz: jnp.ndarray,
+    centers: jnp.ndarray,
+    radius: float,
+    nsample: int,
+    *,
+    center_idx: jnp.ndarray | None = None,
+    valid: jnp.ndarray | None = None,
+    chunk_size: int | None = None,
+) -> jnp.ndarray:
+    """PointNet++ ball query: up to ``nsample`` neighbours within ``radius``.
+
+    Without ``center_idx``: the first ``nsample`` points (in index order) with
+    ``|p - c|^2 < radius^2``; missing slots repeat the first one found; if the ball
+    is empty every slot holds the nearest point.
+
+    With ``center_idx`` (the centres are ``xyz[b, center_idx[b, m]]``, e.g. FPS
+    output): slot 0 is the centroid itself, then the other in-ball points in index
+    order (the centroid excluded), padded with the centroid. The centroid is thus
+    always included, even if ``nsample`` other points are closer in index order.
+
+    Invalid points (``valid`` False) are never returned (except as fallback when a
+    cloud has no valid point at all, or via ``center_idx``).
+
+    Memory: the work is (B, Mc, N) per block of ``Mc`` centres (all ``M`` at once
+    when ``chunk_size`` is None): one float32 score array feeding ``lax.top_k``
+    (distances, masks and scores fuse into it), i.e. ``4 B Mc N`` bytes. For the
+    paper's first level at batch 64 (M=3072, N=6144) that is 4.8 GB; pass e.g.
+    ``chunk_size=512`` to bound it to 0.8 GB at the cost of a sequential loop over
+    ``M / chunk_size`` blocks.
+
+    Args:
+      xyz: (B, N, 3) points.
+      centers: (B, M, 3) query centres.
+      radius: ball radius (same units as ``xyz``).
+      nsample: neighbours per centre (static).
+      center_idx: optional (B, M) int indices of the centres in ``xyz``.
+      valid: optional (B, N) bool.
+      chunk_size: optional number of centres per block (static).
+    Returns:
+      (B, M, nsample) int32 indices into axis 1 of ``xyz``.
+    """
+    xyz, centers = jnp.asarray(xyz), jnp.asarray(centers)
+    _check_points("xyz", xyz)
+    _check_points("centers", centers)
+    if centers.shape[0] != xyz.shape[0]:
+        raise ValueError(
+            f"centers: expected batch {xyz.shape[0]} like xyz, got {tuple(centers.shape)}"
+        )
+    _check_positive_int("nsample", nsample)
+    if isinstance(radius, int | float) and not radius > 0:
+        raise ValueError(f"radius: expected > 0, got {radius!r}")
+    if center_idx is not None:
+        center_idx = jnp.asarray(center_idx)
+        if center_idx.shape != centers.shape[:2]:
+            raise ValueError(
+                f"center_idx: expected shape {centers.shape[:2]}, got {tuple(center_idx.shape)}"
+            )
+    valid = _check_valid(valid, xyz)
+    radius_sq = jnp.asarray(radius, jnp.float32) ** 2
+
+    def block(c, ci):
+        return _ball_query_block(xyz, c, ci, valid, radius_sq, nsample)
+
+    if chunk_size is None or chunk_size >= centers.shape[1]:
+        return block(centers, center_idx)
+    _check_positive_int("chunk_size", chunk_size)
+    if center_idx is None:
+        return _map_over_center_chunks(lambda c: block(c, None), centers, (), chunk_size)
+    return _map_over_center_chunks(block, centers, (center_idx,), chunk_size)
+
+
+def group_points(
+    xyz: jnp.ndarray,
+    features: jnp.ndarray | None,
+    idx: jnp.ndarray,
+    centers: jnp.ndarray,
+    *,
+    scale: float = 1.0,
+) -> jnp.ndarray:
+    """Gather neighbourhoods: centred (and scaled) xyz, then the features.
+
+    Args:
+      xyz: (B, N, 3).
+      features: (B, N, C) or None.
+      idx: (B, M, S) int neighbour indices (e.g. from :func:`ball_query`).
+      centers: (B, M, 3).
+      scale: the relative xyz is divided by it (PointNet++ uses the radius).
+    Returns:
+      (B, M, S, 3 + C): ``(xyz[idx] - center) / scale`` concatenated with
+      ``features[idx]`` (C = 0 without features).
+    """
+    xyz, centers, idx = jnp.asarray(xyz), jnp.asarray(centers), jnp.asarray(idx)
+    _check_points("xyz", xyz)
+    _check_points("centers", centers)
+    if idx.ndim != 3 or idx.shape[:2] != centers.shape[:2]:
+        raise ValueError(f"idx: expected shape {centers.shape[:2]} + (S,), got {tuple(idx.shape)}")
+    rel = (gather_points(xyz, idx) - centers[:, :, None, :]) / scale
+    if features is None:
+        return rel
+    features = jnp.asarray(features)
+    if features.ndim != 3 or features.shape[:2] != xyz.shape[:2]:
+        raise ValueError(
+            f"features: expected shape {xyz.shape[:2]} + (C,), got {tuple(features.shape)}"
+        )
+    return jnp.concatenate([rel, gather_points(features, idx).astype(rel.dtype)], axis=-1)
+
+
+def knn(
+    xyz: jnp.ndarray,
+    centers: jnp.ndarray,
+    k: int,
+    *,
+    valid: jnp.ndarray | None = None,
+) -> jnp.ndarray:
+    """Indices of the ``k`` nearest points to each centre, nearest first.
+
+    Ties go to the lowest index (``lax.top_k`` semantics). Invalid points rank
+    after every valid one. Memory: one (B, M, N) float array.
+
+    Args:
+      xyz: (B, N, 3).
+      centers: (B, M, 3).
+      k: neighbours per centre (static), ``k <= N``.
+      valid: optional (B, N) bool.
+    Returns:
+      (B, M, k) int32.
+    """
+    xyz, centers = jnp.asarray(xyz), jnp.asarray(centers)
+    _check_points("xyz", xyz)
+    _check_points("centers", centers)
+    _check_positive_int("k", k)
+    if k > xyz.shape[1]:
+        raise ValueError(f"k: expected <= N = {xyz.shape[1]}, got {k}")
+    valid = _check_valid(valid, xyz)
+    score = jnp.where(valid[:, None, :], -squared_distances(xyz, centers), _NEG)
+    return lax.top_k(score, k)[1].astype(jnp.int32)

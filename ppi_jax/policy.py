@@ -1,0 +1,329 @@
+"""The policy bundle a user touches: ``init``, ``loss``, ``sample``.
+
+Everything here is a pure function of ``(params, inputs, key)``; jittable and
+``vmap``-able. Inputs and outputs are in world units; normalisation happens
+inside.
+
+Observation dict (``obs``), batch-first:
+  points        (B, N, 3)   world xyz of the scene cloud
+  features      (B, N, F)   per-point features (colours, or DINOv2 features)
+  proprio       (B, 2, 8)   current [xyz, qxyzw, open] of both hands
+  query_points  (B, Nq, 3)  points on the manipulated object at frame 0
+  lang          (B, Dl)     one sentence embedding (or a one-hot instruction)
+Training targets (added to ``obs`` to make a ``batch``):
+  actions       (B, 2, H, 8)  the next H poses, index 0 = current pose
+  keyposes      (B, 2, K, 8)  the next K keyposes
+  pointflow     (B, K, Nq, 3) query points at the next K keyframes
+
+``sample`` returns ``{"actions": (B,2,H,8), "keyposes": (B,2,K,8),
+"pointflow": (B,K,Nq,3)}`` (the keys the variant predicts; ``actions`` always)
+with unit quaternions and openness in [0, 1].
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from ppi_jax import diffusion, geometry, normalize, presets
+from ppi_jax.model import PPIDenoiser
+
+OBS_KEYS = ("points", "features", "proprio", "query_points", "lang")
+TARGET_KEYS = ("actions", "keyposes", "pointflow")
+
+
+class Policy(NamedTuple):
+    """Pure functions of one model config and normaliser."""
+
+    config: Any
+    normalizer: normalize.Normalizer
+    module: PPIDenoiser
+    init: Any
+    loss: Any
+    sample: Any
+
+
+def expected_shapes(cfg, batch_size: int, with_targets: bool) -> dict:
+    """The shapes ``loss``/``sample`` expect, by key."""
+    b, n, nq = batch_size, cfg.num_points, cfg.num_query
+    k, h = cfg.num_keyposes, cfg.horizon
+    shapes = {
+        "points": (b, n, 3),
+        "features": (b, n, cfg.feature_dim),
+        "proprio": (b, 2, 8),
+        "query_points": (b, nq, 3),
+        "lang": (b, cfg.lang_dim),
+    }
+    if with_targets:
+        shapes.update(actions=(b, 2, h, 8), keyposes=(b, 2, k, 8), pointflow=(b, k, nq, 3))
+    return shapes
+
+
+def check_batch(cfg, batch: dict, with_targets: bool) -> int:
+    """Raises ValueError listing every missing key or wrong shape; returns B."""
+    if "points" not in batch:
+        raise ValueError(f"batch lacks 'points'; has keys {sorted(batch)}")
+    b = batch["points"].shape[0]
+    problems = []
+    for key, shape in expected_shapes(cfg, b, with_targets).items():
+        if key not in batch:
+            problems.append(f"{key}: missing")
+        elif tuple(batch[key].shape) != shape:
+            problems.append(f"{key}: expected {shape}, got {tuple(batch[key].shape)}")
+    if problems:
+        raise ValueError("batch does not match the model config: " + "; ".join(problems))
+    return b
+
+
+def module_config(cfg, normalizer: normalize.Normalizer):
+    """Copy of ``cfg`` with PointNet++ radii converted to normalised units."""
+    scale = float(normalizer.pos_scale)
+    mc = ml_collections.ConfigDict(cfg.to_dict())
+    mc.sa_levels = [dict(lvl, radius=float(lvl["radius"]) / scale) for lvl in cfg.sa_levels]
+    mc.lock()
+    return mc
+
+
+def _normalise_obs(nrm, obs):
+    return dict(
+        points=normalize.normalize_positions(nrm, obs["points"]),
+        features=normalize.normalize_features(nrm, obs["features"]),
+        lang=obs["lang"],
+        proprio=normalize.normalize_pose(nrm, obs["proprio"]),
+        query_points=normalize.normalize_positions(nrm, obs["query_points"]),
+    )
+
+
+def _l1(x):
+    """Mean absolute value over all but the arm axis (axis 1), summed over arms."""
+    per_arm = jnp.mean(jnp.abs(x), axis=tuple(i for i in range(x.ndim) if i != 1))
+    return jnp.sum(per_arm)
+
+
+def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
+    """Builds the policy functions of a model config (``presets.model_config``)."""
+    presets.validate(cfg)
+    mcfg = module_config(cfg, normalizer)
+    module = PPIDenoiser(mcfg)
+    use_pf, use_kp, use_ct = presets.stages(cfg)
+    dcfg = cfg.diffusion
+    pos_sched = diffusion.make_schedule(
+        dcfg.pos_schedule, dcfg.num_train_steps, dcfg.beta_start, dcfg.beta_end
+    )
+    rot_sched = diffusion.make_schedule(
+        dcfg.rot_schedule, dcfg.num_train_steps, dcfg.beta_start, dcfg.beta_end
+    )
+    w = cfg.loss
+    nrm = normalizer
+
+    def init(key, example_batch):
+        b = check_batch(cfg, example_batch, with_targets=False)
+        o = _normalise_obs(nrm, example_batch)
+        kp = jnp.zeros((b, 2, cfg.num_keyposes, 7))
+        ct = jnp.zeros((b, 2, cfg.horizon, 7))
+        t = jnp.zeros((b,), jnp.int32)
+        return module.init(key, **o, t=t, noisy_keyposes=kp, noisy_actions=ct)
+
+    def _noisy(x, key, t):
+        """x: (B, 2, T, 8) world -> (noisy (B,2,T,7), eps_pos, eps_rot, open target)."""
+        pos0 = normalize.normalize_positions(nrm, x[..., :3])
+        rot0 = x[..., 3:7]
+        k1, k2 = jax.random.split(key)
+        eps_pos = jax.random.normal(k1, pos0.shape)
+        eps_rot = jax.random.normal(k2, rot0.shape)
+        noisy = jnp.concatenate(
+            [
+                diffusion.add_noise(pos_sched, pos0, eps_pos, t),
+                diffusion.add_noise(rot_sched, rot0, eps_rot, t),
+            ],
+            axis=-1,
+        )
+        return noisy, eps_pos, eps_rot, x[..., 7]
+
+    def loss(params, batch, key):
+        """Diffusion + regression loss. Returns (loss, metrics)."""
+        b = check_batch(cfg, batch, with_targets=True)
+        o = _normalise_obs(nrm, batch)
+        key_t, key_kp, key_ct = jax.random.split(key, 3)
+        t = jax.random.randint(key_t, (b,), 0, dcfg.num_train_steps)
+        kp_noisy, kp_eps_pos, kp_eps_rot, kp_open = _noisy(batch["keyposes"], key_kp, t)
+        ct_noisy, ct_eps_pos, ct_eps_rot, ct_open = _noisy(batch["actions"], key_ct, t)
+        out = module.apply(
+            params,
+            **o,
+            t=t,
+            noisy_keyposes=kp_noisy if use_kp else None,
+            noisy_actions=ct_noisy if use_ct else None,
+        )
+        metrics = {}
+        total = 0.0
+        for name, used, eps_pos, eps_rot, open_t in (
+            ("keypose", use_kp, kp_eps_pos, kp_eps_rot, kp_open),
+            ("action", use_ct, ct_eps_pos, ct_eps_rot, ct_open),
+        ):
+            if not used:
+                continue
+            l_pos = _l1(out[f"{name}_eps_pos"] - eps_pos)
+            l_rot = _l1(out[f"{name}_eps_rot"] - eps_rot)
+            l_open = _l1(jax.nn.sigmoid(out[f"{name}_open_logit"]) - open_t)
+            metrics.update({f"{name}_pos": l_pos, f"{name}_rot": l_rot, f"{name}_open": l_open})
+            total = total + w.w_pos * l_pos + w.w_rot * l_rot + w.w_open * l_open
+        if use_pf:
+            target = normalize.normalize_positions(nrm, batch["pointflow"])
+            l_pf = jnp.mean(jnp.abs(out["pointflow"] - target))
+            metrics["pointflow"] = l_pf
+            total = total + w.w_pointflow * l_pf
+        metrics["loss"] = total
+        return total, metrics
+
+    def sample(params, obs, key, *, sampler=None, steps=None, eta=0.0):
+        """Samples actions (and interfaces) for a batch of observations."""
+        b = check_batch(cfg, obs, with_targets=False)
+        sampler = sampler or dcfg.sampler
+        steps = steps or dcfg.num_inference_steps
+        o = _normalise_obs(nrm, obs)
+        ctx = module.apply(params, **o, method=PPIDenoiser.encode)
+        k, h = cfg.num_keyposes, cfg.horizon
+        shapes, scheds = [], []
+        if use_kp:
+            shapes += [(b, 2, k, 3), (b, 2, k, 4)]
+            scheds += [pos_sched, rot_sched]
+        if use_ct:
+            shapes += [(b, 2, h, 3), (b, 2, h, 4)]
+            scheds += [pos_sched, rot_sched]
+        key_init, key_loop = jax.random.split(key)
+        x_T = tuple(
+            jax.random.normal(kk, s)
+            for kk, s in zip(jax.random.split(key_init, len(shapes)), shapes, strict=True)
+        )
+
+        def eps_fn(x, t):
+            x = list(x)
+            kp = jnp.concatenate(x[:2], -1) if use_kp else None
+            ct = jnp.concatenate(x[-2:], -1) if use_ct else None
+            out = module.apply(params, ctx, t, kp, ct, method=PPIDenoiser.denoise)
+            eps = []
+            aux = {}
+            if use_kp:
+                eps += [out["keypose_eps_pos"], out["keypose_eps_rot"]]
+                aux["keypose_open"] = out["keypose_open_logit"]
+            if use_ct:
+                eps += [out["action_eps_pos"], out["action_eps_rot"]]
+                aux["action_open"] = out["action_open_logit"]
+            if use_pf:
+                aux["pointflow"] = out["pointflow"]
+            return tuple(eps), aux
+
+        clip = float(dcfg.clip_sample) or None
+        x0, aux = diffusion.sample(
+            eps_fn,
+            tuple(scheds),
+            x_T,
+            key_loop,
+            sampler=sampler,
+            num_steps=steps,
+            eta=eta,
+            clip_sample=clip,
+        )
+        x0 = list(x0)
+
+        def to_pose(pos, rot, open_logit):
+            return jnp.concatenate(
+                [
+                    normalize.unnormalize_positions(nrm, pos),
+                    geometry.quat_normalize(rot),
+                    jax.nn.sigmoid(open_logit)[..., None],
+                ],
+                axis=-1,
+            )
+
+        result = {}
+        if use_kp:
+            result["keyposes"] = to_pose(x0[0], x0[1], aux["keypose_open"])
+        if use_ct:
+            result["actions"] = to_pose(x0[-2], x0[-1], aux["action_open"])
+        else:
+            result["actions"] = interpolate_to_keypose(
+                obs["proprio"], result["keyposes"][:, :, 0], h
+            )
+        if use_pf:
+            result["pointflow"] = normalize.unnormalize_positions(nrm, aux["pointflow"])
+        return result
+
+    return Policy(cfg, normalizer, module, init, loss, sample)
+
+
+def interpolate_to_keypose(current, target, horizon: int):
+    """Straight-line/slerp chunk from the current pose to a keypose.
+
+    The keyframe-only ablation has no continuous head; its chunk moves the hand
+    from ``current`` to the first predicted keypose, a stand-in for the motion
+    planner keyframe policies use. Index 0 is the current pose.
+
+    Args:
+      current: (B, 2, 8) current poses. target: (B, 2, 8) keyposes.
+    Returns:
+      (B, 2, horizon, 8).
+    """
+    s = jnp.linspace(0.0, 1.0, horizon)[None, None, :, None]
+    pos = current[..., None, :3] * (1 - s) + target[..., None, :3] * s
+    rot = geometry.quat_slerp(current[..., None, 3:7], target[..., None, 3:7], s)
+    # Openness switches when the keypose is reached.
+    open_now = jnp.clip(current[..., None, 7], 0.0, 1.0)
+    open_ = jnp.where(s[..., 0] < 1.0, open_now, target[..., None, 7])
+    return jnp.concatenate([pos, rot, open_[..., None]], axis=-1)
+
+
+def example_batch(cfg, batch_size: int = 2, key=None, with_targets: bool = True) -> dict:
+    """A random batch of the right shapes in a 1 m workspace (tests, benchmarks)."""
+    key = jax.random.PRNGKey(0) if key is None else key
+    shapes = expected_shapes(cfg, batch_size, with_targets)
+    keys = dict(zip(shapes, jax.random.split(key, len(shapes)), strict=True))
+    batch = {}
+    for name, shape in shapes.items():
+        x = jax.random.uniform(keys[name], shape, minval=-0.5, maxval=0.5)
+        if name in ("proprio", "actions", "keyposes"):
+            q = geometry.quat_normalize(jax.random.normal(keys[name], shape[:-1] + (4,)))
+            x = jnp.concatenate([x[..., :3], q, (x[..., 7:] > 0).astype(jnp.float32)], -1)
+        if name == "features":
+            x = x + 0.5
+        batch[name] = x
+    return batch
+
+
+def default_normalizer(cfg) -> normalize.Normalizer:
+    """A normaliser for a 1 m workspace centred at the origin with features in [0, 1]."""
+    f = cfg.feature_dim
+    return normalize.from_bounds([-0.5] * 3, [0.5] * 3, [0.0] * f, [1.0] * f)
+
+
+def save_policy_spec(directory: str, cfg, normalizer: normalize.Normalizer) -> None:
+    """Writes ``model_config.json`` and ``normalizer.json`` (no pickle)."""
+    os.makedirs(directory, exist_ok=True)
+    with open(os.path.join(directory, "model_config.json"), "w") as f:
+        json.dump(cfg.to_dict(), f, indent=2, default=list)
+    with open(os.path.join(directory, "normalizer.json"), "w") as f:
+        json.dump(normalizer.to_dict(), f)
+
+
+def load_policy_spec(directory: str):
+    """Reads what ``save_policy_spec`` wrote; returns (cfg, normalizer)."""
+    paths = [os.path.join(directory, n) for n in ("model_config.json", "normalizer.json")]
+    for p in paths:
+        if not os.path.exists(p):
+            raise FileNotFoundError(f"{p} not found: is {directory} a ppi-jax policy directory?")
+    try:
+        with open(paths[0]) as f:
+            cfg_dict = json.load(f)
+        with open(paths[1]) as f:
+            nrm = normalize.Normalizer.from_dict(json.load(f))
+    except json.JSONDecodeError as e:
+        raise ValueError(f"corrupt JSON in {directory}: {e}") from e
+    base = presets.model_config(cfg_dict.get("preset", "paper"), cfg_dict.get("variant", "ppi"))
+    base.update(cfg_dict)
+    return base, nrm

@@ -1,0 +1,158 @@
+"""Model size presets and ablation variants, as ``ml_collections.ConfigDict``.
+
+``model_config(preset, variant)`` gives the configuration the model, the
+policy and the trainer read. Presets:
+
+- ``paper``: the authors' simulation sizes (REFERENCE.md section 2): width 288,
+  6144 cloud points with 384-d features, PointNet++ 3072/0.04/32 then
+  1024/0.08/64, 200 query points, 2 cross layers, 4 layers per stage, 2 per
+  head. 9 heads of 32 instead of 8 of 36 so cuDNN fused attention applies.
+- ``simple``: Simple PPI: 512 scene points, 64 scene tokens, 50 query
+  points, half the layers, DDIM 5.
+- ``cpu``: a small model that trains in minutes on 2 CPU cores.
+
+Variants (the paper's ablation table, one model code path):
+``ppi`` (pointflow -> keypose -> continuous), ``continuous``, ``keyframe``,
+``continuous_on_keypose``, ``continuous_on_pointflow``.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+VARIANTS = {
+    # name: (use_pointflow, use_keypose, use_continuous)
+    "ppi": (True, True, True),
+    "continuous": (False, False, True),
+    "keyframe": (False, True, False),
+    "continuous_on_keypose": (False, True, True),
+    "continuous_on_pointflow": (True, False, True),
+}
+PRESETS = ("paper", "simple", "cpu")
+
+
+def _base() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.preset = "paper"
+    c.variant = "ppi"
+    c.width = 288
+    c.num_heads = 9
+    c.ffn_hidden = 288
+    c.num_points = 6144
+    c.feature_dim = 384
+    c.lang_dim = 1024
+    c.state_hidden = 128
+    c.num_query = 200
+    c.num_keyposes = 4
+    c.horizon = 50
+    # Radii in metres; the policy converts them with the workspace normaliser.
+    c.sa_levels = [
+        dict(num_centroids=3072, radius=0.04, nsample=32, mlp=(64, 64, 128)),
+        dict(num_centroids=1024, radius=0.08, nsample=64, mlp=(128, 128, 288)),
+    ]
+    c.sa_norm = "layer"
+    c.remat = False
+    c.num_cross_layers = 2
+    c.num_stage_layers = 4
+    c.num_head_layers = 2
+    c.dtype = "float32"  # compute dtype of dense/attention layers: float32 | bfloat16
+    c.diffusion = ml_collections.ConfigDict(
+        dict(
+            num_train_steps=1000,
+            pos_schedule="scaled_linear",
+            rot_schedule="squaredcos_cap_v2",
+            beta_start=1e-4,
+            beta_end=0.02,
+            sampler="ddpm",
+            num_inference_steps=20,
+            clip_sample=0.0,  # 0 disables clipping of the predicted x0
+        )
+    )
+    c.loss = ml_collections.ConfigDict(dict(w_pos=30.0, w_rot=10.0, w_open=30.0, w_pointflow=600.0))
+    return c
+
+
+def model_config(preset: str = "paper", variant: str = "ppi") -> ml_collections.ConfigDict:
+    """Returns the model configuration of a size preset and an ablation variant."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid: {PRESETS}")
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; valid: {tuple(VARIANTS)}")
+    c = _base()
+    c.preset = preset
+    c.variant = variant
+    if preset == "simple":
+        c.num_points = 512
+        c.num_query = 50
+        c.sa_levels = [
+            dict(num_centroids=256, radius=0.04, nsample=32, mlp=(64, 64, 128)),
+            dict(num_centroids=64, radius=0.08, nsample=32, mlp=(128, 128, 288)),
+        ]
+        c.num_cross_layers = 1
+        c.num_stage_layers = 2
+        c.num_head_layers = 1
+        c.diffusion.sampler = "ddim"
+        c.diffusion.num_inference_steps = 5
+    elif preset == "cpu":
+        c.width = 96
+        c.num_heads = 4
+        c.ffn_hidden = 96
+        c.state_hidden = 64
+        c.num_points = 512
+        c.feature_dim = 3
+        c.lang_dim = 16
+        c.num_query = 32
+        c.sa_levels = [
+            dict(num_centroids=128, radius=0.06, nsample=16, mlp=(32, 32, 64)),
+            dict(num_centroids=32, radius=0.12, nsample=16, mlp=(64, 64, 96)),
+        ]
+        c.num_cross_layers = 1
+        c.num_stage_layers = 1
+        c.num_head_layers = 1
+        c.diffusion.num_train_steps = 100
+        c.diffusion.sampler = "ddim"
+        c.diffusion.num_inference_steps = 10
+    validate(c)
+    return c
+
+
+def stages(cfg) -> tuple[bool, bool, bool]:
+    """(use_pointflow, use_keypose, use_continuous) of a config's variant."""
+    return VARIANTS[cfg.variant]
+
+
+def validate(cfg) -> None:
+    """Raises ValueError naming the field when a model config is inconsistent."""
+    if cfg.variant not in VARIANTS:
+        raise ValueError(f"model.variant={cfg.variant!r}; valid: {tuple(VARIANTS)}")
+    if cfg.width % cfg.num_heads:
+        raise ValueError(f"model.width={cfg.width} is not divisible by num_heads={cfg.num_heads}")
+    if cfg.width % 6:
+        raise ValueError(f"model.width={cfg.width} must be divisible by 6 (rotary 3D encoding)")
+    if (cfg.width // cfg.num_heads) % 2:
+        raise ValueError(f"head dim {cfg.width // cfg.num_heads} must be even (rotary pairs)")
+    if cfg.sa_levels[-1]["mlp"][-1] != cfg.width:
+        raise ValueError(
+            f"last PointNet++ level outputs {cfg.sa_levels[-1]['mlp'][-1]} channels, "
+            f"model.width is {cfg.width}"
+        )
+    prev = cfg.num_points
+    for i, lvl in enumerate(cfg.sa_levels):
+        if lvl["num_centroids"] > prev:
+            raise ValueError(
+                f"sa_levels[{i}].num_centroids={lvl['num_centroids']} exceeds its input size {prev}"
+            )
+        prev = lvl["num_centroids"]
+    for name in ("num_query", "num_keyposes", "horizon", "num_points", "feature_dim", "lang_dim"):
+        if int(cfg[name]) < 1:
+            raise ValueError(f"model.{name}={cfg[name]} must be >= 1")
+    if cfg.dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"model.dtype={cfg.dtype!r}; valid: float32, bfloat16")
+    d = cfg.diffusion
+    if d.sampler not in ("ddpm", "ddim"):
+        raise ValueError(f"model.diffusion.sampler={d.sampler!r}; valid: ddpm, ddim")
+    if not 1 <= d.num_inference_steps <= d.num_train_steps:
+        raise ValueError(
+            f"model.diffusion.num_inference_steps={d.num_inference_steps} must be in "
+            f"[1, num_train_steps={d.num_train_steps}]"
+        )

@@ -1,0 +1,368 @@
+"""Tests of the Linen blocks: AdaLN, feed-forward, relative attention, stacks."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ppi_jax import layers
+
+B, LQ, LK, D, H = 2, 5, 4, 12, 2  # head dim 6: even, and D divisible by 6 for rotary
+
+
+# ---------------------------------------------------------------- numpy references
+
+
+def _np_silu(x):
+    return x / (1.0 + np.exp(-x))
+
+
+def _np_layernorm(x, p, eps=1e-6):
+    mu = x.mean(-1, keepdims=True)
+    var = ((x - mu) ** 2).mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(var + eps) * p["scale"] + p["bias"]
+
+
+def _np_dense(x, p):
+    return x @ np.asarray(p["kernel"], np.float64) + np.asarray(p["bias"], np.float64)
+
+
+def _np_adaln(x, cond, p):
+    mod = _np_dense(_np_silu(cond), p["modulation"])
+    scale, shift = np.split(mod[:, None, :], 2, axis=-1)
+    return x * (1 + scale) + shift
+
+
+def _np_rotary(x, pos):
+    """x: (B, L, dim), pos: (B, L, 3): rotate pair (2i, 2i+1) of each axis part."""
+    dim = x.shape[-1]
+    part = dim // 3
+    freqs = 10000.0 ** (-2.0 * np.arange(part // 2) / part)
+    out = x.copy()
+    for axis in range(3):
+        ang = pos[..., axis : axis + 1] * freqs  # (B, L, part/2)
+        even = x[..., axis * part : (axis + 1) * part : 2]
+        odd = x[..., axis * part + 1 : (axis + 1) * part : 2]
+        out[..., axis * part : (axis + 1) * part : 2] = even * np.cos(ang) - odd * np.sin(ang)
+        out[..., axis * part + 1 : (axis + 1) * part : 2] = odd * np.cos(ang) + even * np.sin(ang)
+    return out
+
+
+def _np_attention(p, query, context, qpos, kpos, cond, mask, num_heads):
+    """Explicit softmax(q k^T / sqrt(d)) v path of RelativeAttention, float64."""
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), p)
+    h = _np_adaln(query, cond, p["adaln"]) if cond is not None else query
+    if context is None:
+        context, kpos = h, qpos
+    q, k, v = (
+        _np_dense(h, p["q_proj"]),
+        _np_dense(context, p["k_proj"]),
+        _np_dense(context, p["v_proj"]),
+    )
+    if qpos is not None:
+        q, k = _np_rotary(q, qpos), _np_rotary(k, kpos)
+    split = lambda t: t.reshape(t.shape[0], t.shape[1], num_heads, -1).transpose(0, 2, 1, 3)
+    qh, kh, vh = split(q), split(k), split(v)
+    logits = qh @ kh.transpose(0, 1, 3, 2) / math.sqrt(qh.shape[-1])  # (B, H, Lq, Lk)
+    if mask is not None:
+        logits = np.where(mask[:, None, None, :], logits, -np.inf)
+    weights = np.exp(logits - logits.max(-1, keepdims=True))
+    weights /= weights.sum(-1, keepdims=True)
+    out = (weights @ vh).transpose(0, 2, 1, 3).reshape(query.shape)
+    return _np_layernorm(query + _np_dense(out, p["out_proj"]), p["norm"]), weights
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def _inputs(seed=0):
+    rng = np.random.default_rng(seed)
+    f = lambda *s: rng.normal(size=s).astype(np.float32)
+    return dict(
+        query=f(B, LQ, D),
+        context=f(B, LK, D),
+        query_pos=rng.uniform(-1, 1, (B, LQ, 3)).astype(np.float32),
+        context_pos=rng.uniform(-1, 1, (B, LK, 3)).astype(np.float32),
+        cond=f(B, 7),
+    )
+
+
+def _randomise(variables, seed=1, scale=0.5):
+    """Replaces every parameter (zero-initialised AdaLN included) with numpy noise.
+
+    ``variables`` may be real arrays or the ShapeDtypeStructs of ``jax.eval_shape``.
+    """
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda a: jnp.asarray(scale * rng.normal(size=a.shape), a.dtype), variables)
+
+
+def _abstract_init(module, *args, **kwargs):
+    """Traces ``module.init`` without running it (shape errors raise while tracing)."""
+    return jax.eval_shape(lambda: module.init(jax.random.key(0), *args, **kwargs))
+
+
+def _random_variables(module, *args, seed=1, scale=0.5, **kwargs):
+    """Random parameters of ``module`` without compiling its init."""
+    return _randomise(_abstract_init(module, *args, **kwargs), seed, scale)
+
+
+@pytest.fixture(scope="module")
+def attention():
+    """A RelativeAttention with randomised params (AdaLN included) and a jitted apply."""
+    module = layers.RelativeAttention(D, H)
+    x = _inputs()
+    variables = _random_variables(
+        module, x["query"], x["context"], x["query_pos"], x["context_pos"], x["cond"]
+    )
+    apply = jax.jit(module.apply)
+    weights = jax.jit(lambda v, *a: module.apply(v, *a, method="attention_weights"))
+    return variables, apply, weights
+
+
+# ---------------------------------------------------------------- sinusoidal embedding
+
+
+def test_sinusoidal_embedding_known_values_and_relative_dot():
+    emb = layers.sinusoidal_embedding(jnp.array([0.0, 3.0, 7.0]), 8)
+    assert emb.shape == (3, 8)
+    np.testing.assert_allclose(np.asarray(emb[0]), [0, 0, 0, 0, 1, 1, 1, 1], atol=1e-7)
+    freqs = 10000.0 ** (-np.arange(4) / 4)
+    np.testing.assert_allclose(
+        np.asarray(emb[1]), np.concatenate([np.sin(3 * freqs), np.cos(3 * freqs)]), atol=1e-6
+    )
+    # sin a sin b + cos a cos b = cos(a - b): the dot product depends on the difference only.
+    shifted = layers.sinusoidal_embedding(jnp.array([10.0, 13.0, 17.0]), 8)
+    np.testing.assert_allclose(float(emb[1] @ emb[2]), float(shifted[1] @ shifted[2]), atol=1e-5)
+    assert layers.sinusoidal_embedding(jnp.zeros((2, 3), jnp.int32), 6).shape == (2, 3, 6)
+
+
+@pytest.mark.parametrize("dim", [0, 1, 7])
+def test_sinusoidal_embedding_bad_dim_raises(dim):
+    with pytest.raises(ValueError, match="even"):
+        layers.sinusoidal_embedding(jnp.zeros(3), dim)
+
+
+# ---------------------------------------------------------------- AdaLN and feed-forward
+
+
+def test_adaln_identity_at_init_and_not_after_perturbing():
+    x = _inputs()
+    module = layers.AdaLN(D)
+    variables = jax.jit(module.init)(jax.random.key(0), x["query"], x["cond"])
+    np.testing.assert_array_equal(
+        np.asarray(module.apply(variables, x["query"], x["cond"])), x["query"]
+    )
+    perturbed = _randomise(variables)
+    out = np.asarray(module.apply(perturbed, x["query"], x["cond"]))
+    np.testing.assert_allclose(
+        out, _np_adaln(x["query"], x["cond"], perturbed["params"]), atol=1e-5
+    )
+    assert np.abs(out - x["query"]).max() > 0.1
+
+
+def test_adaln_bad_shapes_raise():
+    module = layers.AdaLN(D)
+    with pytest.raises(ValueError, match="width=12"):
+        _abstract_init(module, jnp.zeros((B, LQ, 8)), jnp.zeros((B, 4)))
+    with pytest.raises(ValueError, match="cond"):
+        _abstract_init(module, jnp.zeros((B, LQ, D)), jnp.zeros((B + 1, 4)))
+
+
+@pytest.mark.parametrize("with_cond", [True, False])
+def test_feedforward_matches_numpy(with_cond):
+    x = _inputs()
+    cond = x["cond"] if with_cond else None
+    module = layers.FeedForward(D, hidden=20)
+    variables = _random_variables(module, x["query"], cond)
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), variables["params"])
+    assert ("adaln" in p) == with_cond
+    h = _np_adaln(x["query"], cond, p["adaln"]) if with_cond else x["query"]
+    ff = _np_dense(np.maximum(_np_dense(h, p["dense_in"]), 0), p["dense_out"])
+    expected = _np_layernorm(x["query"] + ff, p["norm"])
+    got = jax.jit(module.apply)(variables, x["query"], cond)
+    np.testing.assert_allclose(np.asarray(got), expected, atol=1e-4)
+
+
+# ---------------------------------------------------------------- relative attention
+
+
+@pytest.mark.parametrize("rotary", [True, False])
+@pytest.mark.parametrize("masked", [True, False])
+def test_cross_attention_matches_numpy(attention, rotary, masked):
+    variables, apply, weights = attention
+    x = _inputs(3)
+    qpos = x["query_pos"] if rotary else None
+    kpos = x["context_pos"] if rotary else None
+    mask = np.array([[True, False, True, True], [False, True, True, False]]) if masked else None
+    args = (x["query"], x["context"], qpos, kpos, x["cond"], mask)
+    expected, expected_w = _np_attention(variables["params"], *args, num_heads=H)
+    np.testing.assert_allclose(np.asarray(apply(variables, *args)), expected, atol=1e-4)
+    w = np.asarray(weights(variables, *args))
+    assert w.shape == (B, H, LQ, LK)
+    np.testing.assert_allclose(w, expected_w, atol=1e-5)
+
+
+def test_self_attention_matches_numpy(attention):
+    variables, apply, _ = attention
+    x = _inputs(4)
+    mask = np.array([[True] * 4 + [False], [False] + [True] * 4])
+    args = (x["query"], None, x["query_pos"], None, x["cond"], mask)
+    expected, _ = _np_attention(variables["params"], *args, num_heads=H)
+    np.testing.assert_allclose(np.asarray(apply(variables, *args)), expected, atol=1e-4)
+
+
+def test_rotary_attention_invariant_to_common_translation(attention):
+    variables, apply, _ = attention
+    x = _inputs(5)
+    shift = np.array([0.8, -1.3, 0.4], np.float32)
+    base = apply(variables, x["query"], x["context"], x["query_pos"], x["context_pos"], x["cond"])
+    moved = apply(
+        variables,
+        x["query"],
+        x["context"],
+        x["query_pos"] + shift,
+        x["context_pos"] + shift,
+        x["cond"],
+    )
+    np.testing.assert_allclose(np.asarray(moved), np.asarray(base), atol=2e-4)
+    only_queries = apply(
+        variables, x["query"], x["context"], x["query_pos"] + shift, x["context_pos"], x["cond"]
+    )
+    assert np.abs(np.asarray(only_queries) - np.asarray(base)).max() > 1e-2
+
+
+def test_self_attention_permutation_equivariant(attention):
+    variables, apply, _ = attention
+    x = _inputs(6)
+    perm = np.array([3, 0, 4, 1, 2])
+    base = apply(variables, x["query"], None, x["query_pos"], None, x["cond"])
+    permuted = apply(variables, x["query"][:, perm], None, x["query_pos"][:, perm], None, x["cond"])
+    np.testing.assert_allclose(np.asarray(permuted), np.asarray(base)[:, perm], atol=1e-5)
+
+
+def test_masked_context_token_has_no_influence(attention):
+    variables, apply, _ = attention
+    x = _inputs(7)
+    mask = np.ones((B, LK), bool)
+    mask[:, 2] = False
+    args = dict(query_pos=x["query_pos"], cond=x["cond"], context_mask=mask)
+    base = apply(variables, x["query"], x["context"], context_pos=x["context_pos"], **args)
+    context, pos = x["context"].copy(), x["context_pos"].copy()
+    context[:, 2] += 50.0
+    pos[:, 2] -= 3.0
+    moved = apply(variables, x["query"], context, context_pos=pos, **args)
+    np.testing.assert_array_equal(np.asarray(moved), np.asarray(base))
+    # Without the mask the same perturbation does change the output.
+    unmasked = apply(variables, x["query"], context, x["query_pos"], pos, x["cond"])
+    assert np.abs(np.asarray(unmasked) - np.asarray(base)).max() > 1e-2
+
+
+def test_attention_without_adaln_ignores_cond():
+    x = _inputs()
+    module = layers.RelativeAttention(D, H, use_adaln=False)
+    variables = _random_variables(module, x["query"], x["context"], cond=x["cond"])
+    assert "adaln" not in variables["params"]
+    apply = jax.jit(lambda c: module.apply(variables, x["query"], x["context"], cond=c))
+    a, b = apply(x["cond"]), apply(-x["cond"])
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize(
+    "width,heads,match",
+    [(12, 5, "divisible"), (12, 4, "even"), (12, 0, ">= 1"), (16, 2, "width=16")],
+)
+def test_bad_widths_raise(width, heads, match):
+    with pytest.raises(ValueError, match=match):
+        _abstract_init(layers.RelativeAttention(width, heads), jnp.zeros((B, LQ, D)))
+
+
+@pytest.mark.parametrize(
+    "query_shape,context_shape",
+    [
+        ((B, 0, D), (B, LK, D)),
+        ((B, LQ, D), (B, 0, D)),
+        ((0, LQ, D), (0, LK, D)),
+        ((B, LQ, D), (B + 1, LK, D)),
+    ],
+)
+def test_zero_length_or_mismatched_tokens_raise(query_shape, context_shape):
+    with pytest.raises(ValueError):
+        _abstract_init(
+            layers.RelativeAttention(D, H), jnp.zeros(query_shape), jnp.zeros(context_shape)
+        )
+
+
+def test_bad_positions_and_mask_raise():
+    x = _inputs()
+    module = layers.RelativeAttention(D, H)
+    init = lambda **kw: _abstract_init(module, x["query"], **kw)
+    with pytest.raises(ValueError, match="together"):
+        init(context=x["context"], query_pos=x["query_pos"])
+    with pytest.raises(ValueError, match="context_pos must be None"):
+        init(query_pos=x["query_pos"], context_pos=x["context_pos"])
+    with pytest.raises(ValueError, match="query_pos must have shape"):
+        init(context=x["context"], query_pos=x["context_pos"], context_pos=x["context_pos"])
+    with pytest.raises(ValueError, match="context_mask must have shape"):
+        init(context=x["context"], context_mask=np.ones((B, LQ), bool))
+
+
+# ---------------------------------------------------------------- blocks and stacks
+
+
+def test_attention_stack_equals_sequential_blocks():
+    x = _inputs(8)
+    stack = layers.AttentionStack(3, D, H, ffn_hidden=16)
+    variables = _random_variables(stack, x["query"], x["query_pos"], x["cond"])
+    stacked = variables["params"]["layers"]["block"]
+    assert all(leaf.shape[0] == 3 for leaf in jax.tree.leaves(stacked))
+    block = layers.AttentionBlock(D, H, ffn_hidden=16)
+    remat = layers.AttentionStack(3, D, H, ffn_hidden=16, remat=True)
+
+    @jax.jit
+    def run(v):
+        args = (x["query"], x["query_pos"], x["cond"])
+        sequential = x["query"]
+        for i in range(3):  # unrolled reference: layer i uses slice i of the stacked params
+            layer = jax.tree.map(lambda a, i=i: a[i], v["params"]["layers"]["block"])
+            sequential = block.apply({"params": layer}, sequential, x["query_pos"], x["cond"])
+        return stack.apply(v, *args), sequential, remat.apply(v, *args)
+
+    got, expected, got_remat = run(variables)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(got_remat), np.asarray(got), atol=1e-6)
+
+
+def test_attention_block_cross_attention_and_bfloat16():
+    x = _inputs(9)
+    args = (x["query"], x["query_pos"], x["cond"], x["context"], x["context_pos"])
+    block = layers.AttentionBlock(D, H, ffn_hidden=16)
+    variables = _random_variables(block, *args, scale=0.3)
+    attn = layers.RelativeAttention(D, H)
+    ffn = layers.FeedForward(D, 16)
+    bf16_block = layers.AttentionBlock(D, H, ffn_hidden=16, dtype=jnp.bfloat16)
+
+    @jax.jit
+    def run(v):
+        p = v["params"]
+        attended = attn.apply(
+            {"params": p["attention"]},
+            x["query"],
+            x["context"],
+            x["query_pos"],
+            x["context_pos"],
+            x["cond"],
+        )
+        manual = ffn.apply({"params": p["ffn"]}, attended, x["cond"])
+        return block.apply(v, *args), manual, bf16_block.apply(v, *args)
+
+    f32, manual, bf16 = run(variables)
+    np.testing.assert_allclose(np.asarray(f32), np.asarray(manual), atol=1e-6)
+    assert f32.dtype == jnp.float32 and bf16.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(bf16, np.float32), np.asarray(f32), atol=0.1)
+
+
+def test_attention_stack_bad_depth_raises():
+    with pytest.raises(ValueError, match="num_layers"):
+        _abstract_init(layers.AttentionStack(0, D, H, 16), jnp.zeros((B, LQ, D)), None, None)

@@ -1,0 +1,220 @@
+"""The staged denoiser and the policy bundle: unidirectional attention, variants, sampling."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from ppi_jax import policy as policy_lib
+from ppi_jax import presets
+from ppi_jax.model import PPIDenoiser
+
+
+def tiny_config(variant="ppi"):
+    c = presets.model_config("cpu", variant)
+    c.width = 24
+    c.num_heads = 2
+    c.ffn_hidden = 24
+    c.state_hidden = 16
+    c.num_points = 48
+    c.num_query = 6
+    c.num_keyposes = 2
+    c.horizon = 5
+    c.lang_dim = 4
+    c.sa_levels = [
+        dict(num_centroids=16, radius=0.3, nsample=8, mlp=(16, 16)),
+        dict(num_centroids=8, radius=0.6, nsample=8, mlp=(24, 24)),
+    ]
+    c.diffusion.num_train_steps = 50
+    c.diffusion.num_inference_steps = 5
+    presets.validate(c)
+    return c
+
+
+@pytest.fixture(scope="module")
+def full():
+    cfg = tiny_config("ppi")
+    nrm = policy_lib.default_normalizer(cfg)
+    pol = policy_lib.make_policy(cfg, nrm)
+    batch = policy_lib.example_batch(cfg, 2, jax.random.PRNGKey(1))
+    params = pol.init(jax.random.PRNGKey(0), batch)
+    return cfg, pol, params, batch
+
+
+def _denoise(pol, params, batch, kp, ct, t):
+    o = policy_lib._normalise_obs(pol.normalizer, batch)
+    return pol.module.apply(params, **o, t=t, noisy_keyposes=kp, noisy_actions=ct)
+
+
+def _noisy_inputs(cfg, key, b=2):
+    k1, k2 = jax.random.split(key)
+    kp = jax.random.normal(k1, (b, 2, cfg.num_keyposes, 7))
+    ct = jax.random.normal(k2, (b, 2, cfg.horizon, 7))
+    return kp, ct
+
+
+def test_continuous_tokens_do_not_affect_keyposes_or_pointflow(full):
+    cfg, pol, params, batch = full
+    kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(2))
+    t = jnp.array([3, 40])
+    a = _denoise(pol, params, batch, kp, ct, t)
+    b = _denoise(pol, params, batch, kp, ct + 5.0 * jax.random.normal(jax.random.PRNGKey(3), ct.shape), t)
+    for name in ("keypose_eps_pos", "keypose_eps_rot", "keypose_open_logit", "pointflow"):
+        np.testing.assert_allclose(a[name], b[name], atol=1e-6, err_msg=name)
+    # ... while the continuous outputs do change (the test can fail).
+    assert float(jnp.max(jnp.abs(a["action_eps_pos"] - b["action_eps_pos"]))) > 1e-3
+
+
+def test_keypose_tokens_do_not_affect_pointflow(full):
+    cfg, pol, params, batch = full
+    kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(4))
+    t = jnp.array([7, 7])
+    a = _denoise(pol, params, batch, kp, ct, t)
+    b = _denoise(pol, params, batch, kp + 3.0, ct, t)
+    np.testing.assert_allclose(a["pointflow"], b["pointflow"], atol=1e-6)
+    assert float(jnp.max(jnp.abs(a["keypose_eps_pos"] - b["keypose_eps_pos"]))) > 1e-3
+    # Keyposes feed the continuous stage.
+    assert float(jnp.max(jnp.abs(a["action_eps_pos"] - b["action_eps_pos"]))) > 1e-4
+
+
+def _perturbed(params, seed=0):
+    """Randomises every parameter so zero-initialised AdaLN layers are active."""
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    new = [x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
+    return jax.tree_util.tree_unflatten(tree, new)
+
+
+def test_continuous_loss_has_no_gradient_into_interface_stages(full):
+    cfg, pol, params, batch = full
+    params = _perturbed(params)
+    kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(5))
+    t = jnp.array([10, 20])
+
+    def continuous_loss(p):
+        out = _denoise(pol, p, batch, kp, ct, t)
+        return jnp.sum(out["action_eps_pos"] ** 2) + jnp.sum(out["action_eps_rot"] ** 2)
+
+    def keypose_loss(p):
+        out = _denoise(pol, p, batch, kp, ct, t)
+        return jnp.sum(out["keypose_eps_pos"] ** 2)
+
+    g = jax.grad(continuous_loss)(params)["params"]
+    for name in ("pointflow_stage", "keypose_stage", "pointflow_head", "query_mlp"):
+        norm = optax.global_norm(g[name])
+        assert float(norm) == 0.0, f"continuous loss leaks gradient into {name}: {norm}"
+    # Shared parts do receive gradient from the continuous loss.
+    for name in ("continuous_stage", "pos_head", "traj_encoder", "cloud_cross_0"):
+        assert float(optax.global_norm(g[name])) > 0.0, name
+    # The keypose loss trains the keypose and pointflow stages (the check is not vacuous).
+    gk = jax.grad(keypose_loss)(params)["params"]
+    assert float(optax.global_norm(gk["keypose_stage"])) > 0.0
+    assert float(optax.global_norm(gk["pointflow_stage"])) > 0.0
+
+
+@pytest.mark.parametrize("variant", list(presets.VARIANTS))
+def test_variant_initialises_and_overfits_one_batch(variant):
+    cfg = tiny_config(variant)
+    pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
+    batch = policy_lib.example_batch(cfg, 4, jax.random.PRNGKey(11))
+    params = pol.init(jax.random.PRNGKey(0), batch)
+    key = jax.random.PRNGKey(3)  # fixed noise and steps: a deterministic objective
+    opt = optax.adam(3e-3)
+    state = opt.init(params)
+
+    @jax.jit
+    def step(p, s):
+        (l, m), g = jax.value_and_grad(pol.loss, has_aux=True)(p, batch, key)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, l, m
+
+    first = None
+    for _ in range(60):
+        params, state, loss, metrics = step(params, state)
+        first = float(loss) if first is None else first
+        assert np.isfinite(float(loss))
+    assert float(loss) < 0.5 * first, (variant, first, float(loss))
+    stages = presets.VARIANTS[variant]
+    assert ("pointflow" in metrics) == stages[0]
+    assert ("keypose_pos" in metrics) == stages[1]
+    assert ("action_pos" in metrics) == stages[2]
+
+
+@pytest.mark.parametrize("variant", ["ppi", "keyframe"])
+def test_jit_vmap_sample_returns_unit_quaternions(variant):
+    cfg = tiny_config(variant)
+    pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
+    obs = policy_lib.example_batch(cfg, 1, jax.random.PRNGKey(2), with_targets=False)
+    params = pol.init(jax.random.PRNGKey(0), obs)
+    stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, x, x]), obs)
+    stacked["points"] = stacked["points"] + jnp.array([0.0, 0.01, -0.01])[:, None, None, None]
+    keys = jax.random.split(jax.random.PRNGKey(9), 3)
+    fn = jax.jit(jax.vmap(lambda o, k: pol.sample(params, o, k, sampler="ddim", steps=5)))
+    out = fn(stacked, keys)
+    assert out["actions"].shape == (3, 1, 2, cfg.horizon, 8)
+    q = out["actions"][..., 3:7]
+    np.testing.assert_allclose(jnp.linalg.norm(q, axis=-1), 1.0, atol=1e-5)
+    o = out["actions"][..., 7]
+    assert float(o.min()) >= 0.0 and float(o.max()) <= 1.0
+    assert np.all(np.isfinite(out["actions"]))
+    if variant == "ppi":
+        assert out["keyposes"].shape == (3, 1, 2, cfg.num_keyposes, 8)
+        assert out["pointflow"].shape == (3, 1, cfg.num_keyposes, cfg.num_query, 3)
+    else:
+        # Keyframe-only: the chunk starts at the current pose and ends at the keypose.
+        np.testing.assert_allclose(out["actions"][..., 0, :3], stacked["proprio"][..., :3], atol=1e-5)
+        np.testing.assert_allclose(
+            out["actions"][..., -1, :3], out["keyposes"][..., 0, :3], atol=1e-5
+        )
+
+
+def test_ddim_eta0_sample_is_deterministic_and_ddpm_runs(full):
+    cfg, pol, params, batch = full
+    obs = {k: batch[k] for k in policy_lib.OBS_KEYS}
+    a = pol.sample(params, obs, jax.random.PRNGKey(0), sampler="ddim", steps=5)
+    b = pol.sample(params, obs, jax.random.PRNGKey(0), sampler="ddim", steps=5)
+    np.testing.assert_array_equal(a["actions"], b["actions"])
+    c = pol.sample(params, obs, jax.random.PRNGKey(0), sampler="ddpm")
+    assert np.all(np.isfinite(c["actions"]))
+
+
+def test_wrong_shapes_fail_at_the_boundary_with_expected_and_actual(full):
+    cfg, pol, params, batch = full
+    bad = dict(batch)
+    bad["points"] = bad["points"][:, :10]
+    with pytest.raises(ValueError, match=r"points: expected \(2, 48, 3\), got \(2, 10, 3\)"):
+        pol.loss(params, bad, jax.random.PRNGKey(0))
+    bad = dict(batch)
+    del bad["lang"]
+    with pytest.raises(ValueError, match="lang: missing"):
+        pol.sample(params, bad, jax.random.PRNGKey(0))
+
+
+def test_bad_configs_raise():
+    with pytest.raises(ValueError, match="unknown variant"):
+        presets.model_config("cpu", "nope")
+    with pytest.raises(ValueError, match="unknown preset"):
+        presets.model_config("huge")
+    c = presets.model_config("cpu")
+    c.num_heads = 5
+    with pytest.raises(ValueError, match="divisible by num_heads"):
+        presets.validate(c)
+
+
+def test_paper_preset_parameter_count_is_close_to_the_authors():
+    """The authors' denoiser has 26.2M parameters (REFERENCE.md 2b); same shapes here."""
+    cfg = presets.model_config("paper")
+    cfg.num_points = 64
+    cfg.sa_levels = [dict(lvl) for lvl in cfg.sa_levels]
+    cfg.sa_levels[0]["num_centroids"] = 32
+    cfg.sa_levels[1]["num_centroids"] = 16
+    cfg.num_query = 8
+    nrm = policy_lib.default_normalizer(cfg)
+    pol = policy_lib.make_policy(cfg, nrm)
+    batch = policy_lib.example_batch(cfg, 1, with_targets=False)
+    shapes = jax.eval_shape(pol.init, jax.random.PRNGKey(0), batch)
+    n = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(shapes))
+    # Parameter count does not depend on the number of points or tokens.
+    assert 10e6 < n < 40e6, n
+    assert isinstance(pol.module, PPIDenoiser)
