@@ -34,6 +34,8 @@ from envs_mjx import camera, robot, scene
 # Contacts closer than this count as touching (m); MJX keeps every candidate pair with its
 # signed distance, so "in contact" is a threshold on that distance.
 TOUCH_DIST = 0.002
+# Slack (m) on "the contact point lies between the finger pads" for pinch grasps.
+PINCH_TOLERANCE = 0.004
 
 
 @flax.struct.dataclass
@@ -219,16 +221,21 @@ def geom_roles(m: mujoco.MjModel, si: scene.SceneInfo) -> GeomRoles:
     return GeomRoles(arm=arm, finger=finger, obj=obj, table=int(si.table_geom))
 
 
-def contact_summary(roles: GeomRoles, n_objects: int, data: mjx.Data) -> dict:
+def contact_summary(si: scene.SceneInfo, roles: GeomRoles, data: mjx.Data) -> dict:
     """Who touches what in ``data`` (signed contact distance below TOUCH_DIST).
 
     MJX keeps one slot per candidate geom pair; the slots' geom ids are read from the data
-    (they are constants of the model, filled in by the collision pass).
+    (they are constants of the model, filled in by the collision pass). A finger contact is
+    "inside" when the contact point lies between the two pads, i.e. its offset from the grasp
+    point along the finger slide axis is within the current half opening: a closed hand
+    pushing an object with the outside of its fingers is not pinching it.
 
     Returns:
-      dict with hand (2, n) bool (any hand geom touches object j), pinch (2, n) bool (both
-      fingers of hand i touch object j) and table_contacts () float32 (hand-table contacts).
+      dict with hand (2, n) bool (any hand geom touches object j), pinch (2, n) bool (object j
+      touches the inner side of both fingers of hand i) and table_contacts () float32
+      (hand geoms touching the table-top plane).
     """
+    n = si.n_objects
     contact = data._impl.contact
     g1, g2 = contact.geom1, contact.geom2
     valid = (g1 >= 0) & (g2 >= 0)
@@ -236,8 +243,15 @@ def contact_summary(roles: GeomRoles, n_objects: int, data: mjx.Data) -> dict:
     arm_t, finger_t, obj_t = (jnp.asarray(t) for t in (roles.arm, roles.finger, roles.obj))
     g1, g2 = jnp.maximum(g1, 0), jnp.maximum(g2, 0)
     arms = jnp.arange(2)[:, None, None]  # (2, 1, 1)
-    objs = jnp.arange(n_objects)[None, :, None]  # (1, n, 1)
+    objs = jnp.arange(n)[None, :, None]  # (1, n, 1)
     fingers = jnp.arange(2)[:, None, None, None]  # (2, 1, 1, 1)
+
+    # Offset of every contact point along each hand's finger axis: (2, ncon).
+    tcp = data.site_xpos[si.tcp_site]  # (2, 3)
+    slide_axis = data.site_xmat[si.tcp_site][:, :, 1]  # (2, 3) hand y axis
+    lateral = jnp.einsum("ak,ack->ac", slide_axis, contact.pos[None] - tcp[:, None])
+    half_open = data.qpos[si.arm_qpos_adr[:, 7]]  # (2,)
+    inside = jnp.abs(lateral) <= half_open[:, None] + PINCH_TOLERANCE  # (2, ncon)
 
     def pair(ga, gb):
         """(2, n, ncon) hand-object slot mask and (2, 2, n, ncon) finger-object mask."""
@@ -247,7 +261,8 @@ def contact_summary(roles: GeomRoles, n_objects: int, data: mjx.Data) -> dict:
     hand_a, finger_a = pair(g1, g2)
     hand_b, finger_b = pair(g2, g1)
     hand = jnp.any((hand_a | hand_b) & touching, axis=-1)
-    finger = jnp.any((finger_a | finger_b) & touching, axis=-1)  # (2 fingers, 2 arms, n)
+    finger_in = (finger_a | finger_b) & (touching & inside[:, None, :])[None]
+    finger = jnp.any(finger_in, axis=-1)  # (2 fingers, 2 arms, n)
     on_table = ((arm_t[g1] >= 0) & (g2 == roles.table)) | ((arm_t[g2] >= 0) & (g1 == roles.table))
     return {
         "hand": hand,
@@ -384,7 +399,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         }
 
     def evaluate(data: mjx.Data, info: dict) -> tuple[dict, jax.Array]:
-        touch = contact_summary(roles, n, data)
+        touch = contact_summary(si, roles, data)
         success = task.success(config, si, data, info, touch)
         metrics = {
             "success": success.astype(jnp.float32),
@@ -449,7 +464,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         target = robot.clamp_action(action, lo, hi)
         closed = target[:, 7] < 0.5
         data, info = state.data, state.info
-        touch = contact_summary(roles, n, data)
+        touch = contact_summary(si, roles, data)
         grasp, rows = update_grasp(
             si, data, touch, info["grasp"], info["grasp_eq_data"], closed, config.grasp_mode
         )

@@ -15,6 +15,9 @@ Conventions:
   * depth is the distance along the unit ray (the value `mujoco.mj_ray` returns), -1 on a miss.
   * Only plane, sphere, capsule, ellipsoid, box (and mesh) geoms are seen: `mjx.ray` ignores
     cylinders, so scenes built for these cameras should use capsules or boxes instead.
+  * Colour is the material's rgba when the geom has a material, else the geom's rgba (the
+    rule `mjx.ray` uses for visibility; MuJoCo's OpenGL renderer instead lets a non-default
+    geom rgba override the material). Textures are ignored.
   * `mjx.ray` gathers material colours unconditionally and crashes on a model with no
     materials: give every model at least one (a dummy `<material name="dummy"/>` will do).
 """

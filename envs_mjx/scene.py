@@ -74,11 +74,18 @@ def default_cameras(width: int = 48, height: int = 48) -> tuple[CameraSpec, ...]
     """Front, left shoulder, right shoulder and overhead cameras aimed at the workspace."""
     cx, cy = WORKSPACE_CENTER
     z = TABLE_TOP_Z
+    size = {"width": width, "height": height}
     return (
-        CameraSpec("front", (1.45, 0.0, z + 0.65), (cx, cy, z + 0.1), fovy=50.0, width=width, height=height),
-        CameraSpec("left_shoulder", (-0.05, 0.65, z + 0.75), (cx + 0.05, cy - 0.1, z), fovy=55.0, width=width, height=height),
-        CameraSpec("right_shoulder", (-0.05, -0.65, z + 0.75), (cx + 0.05, cy + 0.1, z), fovy=55.0, width=width, height=height),
-        CameraSpec("overhead", (cx + 0.05, cy, z + 1.05), (cx + 0.05, cy, z), up=(1.0, 0.0, 0.0), fovy=60.0, width=width, height=height),
+        CameraSpec("front", (1.45, 0.0, z + 0.65), (cx, cy, z + 0.1), fovy=50.0, **size),
+        CameraSpec(
+            "left_shoulder", (0.05, 0.85, z + 1.0), (cx + 0.1, cy - 0.1, z), fovy=50.0, **size
+        ),
+        CameraSpec(
+            "right_shoulder", (0.05, -0.85, z + 1.0), (cx + 0.1, cy + 0.1, z), fovy=50.0, **size
+        ),
+        CameraSpec(
+            "overhead", (cx + 0.05, cy, z + 1.05), (cx + 0.05, cy, z), up=(1.0, 0.0, 0.0), **size
+        ),
     )
 
 

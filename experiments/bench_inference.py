@@ -43,6 +43,8 @@ def bench_case(name, batches, repeats, dtype):
     preset, sampler, steps, default_batches = CASES[name]
     cfg = presets.model_config(preset)
     cfg.dtype = dtype
+    if dtype == "bfloat16" and jax.default_backend() == "gpu":
+        cfg.attention_implementation = "cudnn"
     nrm = policy_lib.default_normalizer(cfg)
     pol = policy_lib.make_policy(cfg, nrm)
     rows = []
@@ -94,7 +96,9 @@ def _fmt(row):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", default=None, help="comma list, or 'all' (default: CPU-sized set on CPU)")
+    ap.add_argument(
+        "--cases", default=None, help="comma list, or 'all' (default: CPU-sized set on CPU)"
+    )
     ap.add_argument("--batches", default=None, help="comma list overriding each case's batches")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])

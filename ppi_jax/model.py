@@ -106,6 +106,7 @@ class PoseHead(nn.Module):
     num_heads: int
     ffn_hidden: int
     out: int
+    layer_kwargs: dict | None = None
 
     @nn.compact
     def __call__(self, seq, seq_pos, cond, tokens_per_arm: int):
@@ -116,10 +117,24 @@ class PoseHead(nn.Module):
                 num_heads=self.num_heads,
                 ffn_hidden=self.ffn_hidden,
                 name="attn",
+                **(self.layer_kwargs or {}),
             )(seq, seq_pos, cond)
         b = seq.shape[0]
         arm_tokens = seq[:, : 2 * tokens_per_arm].reshape(b, 2, tokens_per_arm, self.width)
-        return PerArmMLP(self.width, self.out, name="mlp")(arm_tokens)
+        return PerArmMLP(self.width, self.out, name="mlp")(arm_tokens.astype(jnp.float32))
+
+
+def compute_dtype(cfg):
+    """The layers' compute dtype (parameters stay float32)."""
+    return jnp.bfloat16 if cfg.dtype == "bfloat16" else None
+
+
+def layer_kwargs(cfg) -> dict:
+    """dtype / attention kernel / remat settings shared by every attention layer."""
+    return dict(
+        dtype=compute_dtype(cfg),
+        attention_implementation=cfg.get("attention_implementation") or None,
+    )
 
 
 def _stack(cfg, n, name):
@@ -128,7 +143,9 @@ def _stack(cfg, n, name):
         width=cfg.width,
         num_heads=cfg.num_heads,
         ffn_hidden=cfg.ffn_hidden,
+        remat=bool(cfg.remat),
         name=name,
+        **layer_kwargs(cfg),
     )
 
 
@@ -148,7 +165,11 @@ class PPIDenoiser(nn.Module):
         d = cfg.width
         self.cloud_mlp = MLP((d, d), name="cloud_mlp")
         self.scene_encoder = pointnet2.PointNet2Encoder(
-            levels=tuple(dict(v) for v in cfg.sa_levels), norm=cfg.sa_norm, name="pointnet2"
+            levels=tuple(dict(v) for v in cfg.sa_levels),
+            norm=cfg.sa_norm,
+            remat=bool(cfg.remat),
+            dtype=compute_dtype(cfg),
+            name="pointnet2",
         )
         self.state_mlp = MLP((cfg.state_hidden, d), name="state_mlp")
         self.lang_mlp = MLP((d, d), name="lang_mlp")
@@ -157,19 +178,24 @@ class PPIDenoiser(nn.Module):
         self.arm_embedding = self.param("arm_embedding", nn.initializers.normal(0.02), (2, d))
         self.cross_layers = [
             layers.AttentionBlock(
-                width=d, num_heads=cfg.num_heads, ffn_hidden=cfg.ffn_hidden, name=f"cloud_cross_{i}"
+                width=d,
+                num_heads=cfg.num_heads,
+                ffn_hidden=cfg.ffn_hidden,
+                name=f"cloud_cross_{i}",
+                **layer_kwargs(cfg),
             )
             for i in range(cfg.num_cross_layers)
         ]
         if self.use_keypose or self.use_continuous:
             self.lang_cross = layers.RelativeAttention(
-                width=d, num_heads=cfg.num_heads, name="lang_cross"
+                width=d, num_heads=cfg.num_heads, name="lang_cross", **layer_kwargs(cfg)
             )
+            lk = layer_kwargs(cfg)
             self.pos_head = PoseHead(
-                cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4, name="pos_head"
+                cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4, lk, name="pos_head"
             )
             self.rot_head = PoseHead(
-                cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4, name="rot_head"
+                cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4, lk, name="rot_head"
             )
         if self.use_pointflow:
             self.query_mlp = MLP((d, d), name="query_mlp")
@@ -297,6 +323,7 @@ class PPIDenoiser(nn.Module):
             seq_pos = jnp.concatenate([pf_pos, seq_pos], axis=1)
             seq = self.pointflow_stage(seq, seq_pos, cond)
             delta = self.pointflow_head(seq[:, :nq]).reshape(b, nq, k, 3)
+            delta = delta.astype(jnp.float32)
             out["pointflow"] = jnp.swapaxes(ctx["query_pos"][:, :, None] + delta, 1, 2)
         if self.use_keypose:
             seq = jnp.concatenate([kp_tok, seq], axis=1)

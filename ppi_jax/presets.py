@@ -56,6 +56,8 @@ def _base() -> ml_collections.ConfigDict:
     c.num_stage_layers = 4
     c.num_head_layers = 2
     c.dtype = "float32"  # compute dtype of dense/attention layers: float32 | bfloat16
+    # jax.nn.dot_product_attention kernel: "" (XLA), "cudnn" (fused; GPU, bfloat16 only).
+    c.attention_implementation = ""
     c.diffusion = ml_collections.ConfigDict(
         dict(
             num_train_steps=1000,
@@ -146,6 +148,13 @@ def validate(cfg) -> None:
     for name in ("num_query", "num_keyposes", "horizon", "num_points", "feature_dim", "lang_dim"):
         if int(cfg[name]) < 1:
             raise ValueError(f"model.{name}={cfg[name]} must be >= 1")
+    if cfg.get("attention_implementation", "") not in ("", "xla", "cudnn"):
+        raise ValueError(
+            f"model.attention_implementation={cfg.attention_implementation!r}; "
+            "valid: '', xla, cudnn"
+        )
+    if cfg.get("attention_implementation", "") == "cudnn" and cfg.dtype != "bfloat16":
+        raise ValueError("model.attention_implementation='cudnn' needs model.dtype='bfloat16'")
     if cfg.dtype not in ("float32", "bfloat16"):
         raise ValueError(f"model.dtype={cfg.dtype!r}; valid: float32, bfloat16")
     d = cfg.diffusion

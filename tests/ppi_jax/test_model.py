@@ -38,13 +38,17 @@ def full():
     nrm = policy_lib.default_normalizer(cfg)
     pol = policy_lib.make_policy(cfg, nrm)
     batch = policy_lib.example_batch(cfg, 2, jax.random.PRNGKey(1))
-    params = pol.init(jax.random.PRNGKey(0), batch)
+    params = jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
     return cfg, pol, params, batch
 
 
 def _denoise(pol, params, batch, kp, ct, t):
     o = policy_lib._normalise_obs(pol.normalizer, batch)
     return pol.module.apply(params, **o, t=t, noisy_keyposes=kp, noisy_actions=ct)
+
+
+def _denoise_jit(pol, *args):
+    return jax.jit(lambda *a: _denoise(pol, *a))(*args)
 
 
 def _noisy_inputs(cfg, key, b=2):
@@ -58,8 +62,10 @@ def test_continuous_tokens_do_not_affect_keyposes_or_pointflow(full):
     cfg, pol, params, batch = full
     kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(2))
     t = jnp.array([3, 40])
-    a = _denoise(pol, params, batch, kp, ct, t)
-    b = _denoise(pol, params, batch, kp, ct + 5.0 * jax.random.normal(jax.random.PRNGKey(3), ct.shape), t)
+    a = _denoise_jit(pol, params, batch, kp, ct, t)
+    b = _denoise(
+        pol, params, batch, kp, ct + 5.0 * jax.random.normal(jax.random.PRNGKey(3), ct.shape), t
+    )
     for name in ("keypose_eps_pos", "keypose_eps_rot", "keypose_open_logit", "pointflow"):
         np.testing.assert_allclose(a[name], b[name], atol=1e-6, err_msg=name)
     # ... while the continuous outputs do change (the test can fail).
@@ -70,8 +76,8 @@ def test_keypose_tokens_do_not_affect_pointflow(full):
     cfg, pol, params, batch = full
     kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(4))
     t = jnp.array([7, 7])
-    a = _denoise(pol, params, batch, kp, ct, t)
-    b = _denoise(pol, params, batch, kp + 3.0, ct, t)
+    a = _denoise_jit(pol, params, batch, kp, ct, t)
+    b = _denoise_jit(pol, params, batch, kp + 3.0, ct, t)
     np.testing.assert_allclose(a["pointflow"], b["pointflow"], atol=1e-6)
     assert float(jnp.max(jnp.abs(a["keypose_eps_pos"] - b["keypose_eps_pos"]))) > 1e-3
     # Keyposes feed the continuous stage.
@@ -100,17 +106,17 @@ def test_continuous_loss_has_no_gradient_into_interface_stages(full):
         out = _denoise(pol, p, batch, kp, ct, t)
         return jnp.sum(out["keypose_eps_pos"] ** 2)
 
-    g = jax.grad(continuous_loss)(params)["params"]
+    g = jax.jit(jax.grad(continuous_loss))(params)["params"]
     for name in ("pointflow_stage", "keypose_stage", "pointflow_head", "query_mlp"):
-        norm = optax.global_norm(g[name])
+        norm = optax.tree.norm(g[name])
         assert float(norm) == 0.0, f"continuous loss leaks gradient into {name}: {norm}"
     # Shared parts do receive gradient from the continuous loss.
     for name in ("continuous_stage", "pos_head", "traj_encoder", "cloud_cross_0"):
-        assert float(optax.global_norm(g[name])) > 0.0, name
+        assert float(optax.tree.norm(g[name])) > 0.0, name
     # The keypose loss trains the keypose and pointflow stages (the check is not vacuous).
-    gk = jax.grad(keypose_loss)(params)["params"]
-    assert float(optax.global_norm(gk["keypose_stage"])) > 0.0
-    assert float(optax.global_norm(gk["pointflow_stage"])) > 0.0
+    gk = jax.jit(jax.grad(keypose_loss))(params)["params"]
+    assert float(optax.tree.norm(gk["keypose_stage"])) > 0.0
+    assert float(optax.tree.norm(gk["pointflow_stage"])) > 0.0
 
 
 @pytest.mark.parametrize("variant", list(presets.VARIANTS))
@@ -118,16 +124,16 @@ def test_variant_initialises_and_overfits_one_batch(variant):
     cfg = tiny_config(variant)
     pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
     batch = policy_lib.example_batch(cfg, 4, jax.random.PRNGKey(11))
-    params = pol.init(jax.random.PRNGKey(0), batch)
+    params = jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
     key = jax.random.PRNGKey(3)  # fixed noise and steps: a deterministic objective
     opt = optax.adam(3e-3)
     state = opt.init(params)
 
     @jax.jit
     def step(p, s):
-        (l, m), g = jax.value_and_grad(pol.loss, has_aux=True)(p, batch, key)
+        (lval, m), g = jax.value_and_grad(pol.loss, has_aux=True)(p, batch, key)
         u, s = opt.update(g, s, p)
-        return optax.apply_updates(p, u), s, l, m
+        return optax.apply_updates(p, u), s, lval, m
 
     first = None
     for _ in range(60):
@@ -146,7 +152,7 @@ def test_jit_vmap_sample_returns_unit_quaternions(variant):
     cfg = tiny_config(variant)
     pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
     obs = policy_lib.example_batch(cfg, 1, jax.random.PRNGKey(2), with_targets=False)
-    params = pol.init(jax.random.PRNGKey(0), obs)
+    params = jax.jit(pol.init)(jax.random.PRNGKey(0), obs)
     stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, x, x]), obs)
     stacked["points"] = stacked["points"] + jnp.array([0.0, 0.01, -0.01])[:, None, None, None]
     keys = jax.random.split(jax.random.PRNGKey(9), 3)
@@ -163,7 +169,9 @@ def test_jit_vmap_sample_returns_unit_quaternions(variant):
         assert out["pointflow"].shape == (3, 1, cfg.num_keyposes, cfg.num_query, 3)
     else:
         # Keyframe-only: the chunk starts at the current pose and ends at the keypose.
-        np.testing.assert_allclose(out["actions"][..., 0, :3], stacked["proprio"][..., :3], atol=1e-5)
+        np.testing.assert_allclose(
+            out["actions"][..., 0, :3], stacked["proprio"][..., :3], atol=1e-5
+        )
         np.testing.assert_allclose(
             out["actions"][..., -1, :3], out["keyposes"][..., 0, :3], atol=1e-5
         )
@@ -172,10 +180,13 @@ def test_jit_vmap_sample_returns_unit_quaternions(variant):
 def test_ddim_eta0_sample_is_deterministic_and_ddpm_runs(full):
     cfg, pol, params, batch = full
     obs = {k: batch[k] for k in policy_lib.OBS_KEYS}
-    a = pol.sample(params, obs, jax.random.PRNGKey(0), sampler="ddim", steps=5)
-    b = pol.sample(params, obs, jax.random.PRNGKey(0), sampler="ddim", steps=5)
+    sample = jax.jit(pol.sample, static_argnames=("sampler", "steps"))
+    a = sample(params, obs, jax.random.PRNGKey(0), sampler="ddim", steps=5)
+    b = sample(params, obs, jax.random.PRNGKey(0), sampler="ddim", steps=5)
     np.testing.assert_array_equal(a["actions"], b["actions"])
-    c = pol.sample(params, obs, jax.random.PRNGKey(0), sampler="ddpm")
+    d = sample(params, obs, jax.random.PRNGKey(1), sampler="ddim", steps=5)
+    assert float(jnp.max(jnp.abs(a["actions"] - d["actions"]))) > 1e-4
+    c = sample(params, obs, jax.random.PRNGKey(0), sampler="ddpm")
     assert np.all(np.isfinite(c["actions"]))
 
 
