@@ -1,0 +1,193 @@
+"""Training labels from demonstrations: keyframes, action/keypose targets, pointflow.
+
+Host-side numpy (labels are computed once per dataset and cached), one episode
+at a time. Conventions: poses are ``[x, y, z, qx, qy, qz, qw, open]`` per arm,
+``T`` is the episode length.
+
+Keyframes (the PerAct2 / 3D Diffuser Actor rule, REFERENCE.md section 3):
+an arm is *stopped* at step i when all its joint velocities are within
+``vel_threshold`` of zero, its gripper state is unchanged over i-2 .. i+1, i is
+not the second-to-last step, and the stop cooldown has expired. Step i (i > 0)
+is a keyframe when either gripper's open/closed state changes, both arms are
+stopped, or i is the last step. After a stop the cooldown restarts
+(``cooldown`` steps; 10 in PPI, 4 in the peers). If the last two keyframes are
+adjacent the earlier is dropped. PPI pads each episode to ``pad_to`` keyframes
+by adding evenly spaced extra frames; here the padding repeatedly splits the
+largest gap between consecutive keyframes (step 0 counts as the start) at its
+midpoint, which spreads the extra frames evenly and is deterministic.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def gripper_closed(open_: np.ndarray) -> np.ndarray:
+    """Binary gripper state from openness in [0, 1]: (...,) -> (...,) bool."""
+    return np.asarray(open_) < 0.5
+
+
+def keyframe_indices(
+    joint_vel: np.ndarray,
+    openness: np.ndarray,
+    *,
+    vel_threshold: float = 0.1,
+    cooldown: int = 10,
+    pad_to: int = 10,
+) -> np.ndarray:
+    """Keyframe steps of one bimanual episode.
+
+    Args:
+      joint_vel: (T, 2, J) per-arm joint velocities (J arm joints; finger
+        joints excluded).
+      openness: (T, 2) commanded gripper openness per arm.
+      vel_threshold: a joint counts as still when |velocity| <= this.
+      cooldown: steps after a detected stop before the next stop can count.
+      pad_to: pad to at least this many keyframes (0 disables padding).
+    Returns:
+      (Kf,) int64 sorted unique keyframe steps, all in [1, T-1].
+    """
+    joint_vel = np.asarray(joint_vel)
+    closed = gripper_closed(openness)
+    if joint_vel.ndim != 3 or joint_vel.shape[1] != 2:
+        raise ValueError(f"joint_vel must be (T, 2, J), got {joint_vel.shape}")
+    if closed.shape != joint_vel.shape[:2]:
+        raise ValueError(f"openness must be (T, 2) = {joint_vel.shape[:2]}, got {closed.shape}")
+    n = joint_vel.shape[0]
+    if n < 2:
+        raise ValueError(f"an episode needs at least 2 steps, got {n}")
+    still = np.all(np.abs(joint_vel) <= vel_threshold, axis=-1)  # (T, 2)
+    keyframes = []
+    buffer = 0
+    for i in range(n):
+        lo, hi = max(i - 2, 0), min(i + 1, n - 1)
+        unchanged = np.all(closed[lo : hi + 1] == closed[i], axis=0)  # (2,)
+        both_stopped = bool(buffer <= 0 and i != n - 2 and np.all(still[i]) and np.all(unchanged))
+        buffer = cooldown if both_stopped else buffer - 1
+        changed = i > 0 and bool(np.any(closed[i] != closed[i - 1]))
+        if i > 0 and (changed or both_stopped or i == n - 1):
+            keyframes.append(i)
+    if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
+        keyframes.pop(-2)
+    return pad_keyframes(np.asarray(keyframes, np.int64), n, pad_to)
+
+
+def pad_keyframes(keyframes: np.ndarray, num_steps: int, pad_to: int) -> np.ndarray:
+    """Adds frames at the midpoints of the largest gaps until ``pad_to`` are present.
+
+    keyframes: (Kf,) sorted steps in [1, num_steps-1]. Gaps of one step cannot
+    be split, so episodes shorter than ``pad_to`` steps get fewer frames.
+    """
+    kf = sorted(int(k) for k in keyframes)
+    while len(kf) < pad_to:
+        edges = [0] + kf
+        gaps = [(edges[j + 1] - edges[j], j) for j in range(len(kf))]
+        size, j = max(gaps, key=lambda g: (g[0], -g[1]))
+        if size < 2:
+            break
+        kf.insert(j, edges[j] + size // 2)
+    return np.asarray(kf, np.int64)
+
+
+def next_keyframes(keyframes: np.ndarray, num_steps: int, k: int = 4) -> np.ndarray:
+    """For every step t, the first ``k`` keyframes strictly after t.
+
+    Padded by repeating the last one; where none remain, t itself.
+    Returns (T, k) int64.
+    """
+    kf = np.asarray(keyframes, np.int64)
+    out = np.empty((num_steps, k), np.int64)
+    for t in range(num_steps):
+        after = kf[kf > t][:k]
+        if after.size == 0:
+            after = np.array([t])
+        out[t] = np.concatenate([after, np.repeat(after[-1:], k - after.size)])
+    return out
+
+
+def action_chunks(proprio: np.ndarray, action: np.ndarray, horizon: int = 50) -> np.ndarray:
+    """Continuous targets: for every t, [current pose, action_t, action_t+1, ...].
+
+    Index 0 is the current pose (``proprio[t]``); index j >= 1 is the command
+    executed j-1 steps after t, so execution starts at index 1. Past the
+    episode end the last command repeats.
+
+    Args:
+      proprio: (T, 2, 8) measured hand poses; action: (T, 2, 8) commands.
+    Returns:
+      (T, 2, horizon, 8).
+    """
+    proprio, action = np.asarray(proprio), np.asarray(action)
+    n = action.shape[0]
+    idx = np.arange(n)[:, None] + np.arange(horizon - 1)[None, :]  # (T, H-1)
+    future = action[np.minimum(idx, n - 1)]  # (T, H-1, 2, 8)
+    chunk = np.concatenate([proprio[:, None], future], axis=1)  # (T, H, 2, 8)
+    return np.ascontiguousarray(np.swapaxes(chunk, 1, 2))
+
+
+def keypose_targets(action: np.ndarray, next_kf: np.ndarray) -> np.ndarray:
+    """Keypose targets: the commands at the next keyframes.
+
+    action: (T, 2, 8); next_kf: (T, K). Returns (T, 2, K, 8).
+    """
+    return np.ascontiguousarray(np.swapaxes(np.asarray(action)[next_kf], 1, 2))
+
+
+# --------------------------------------------------------------------- pointflow
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """q: (..., 4) xyzw (normalised here) -> (..., 3, 3)."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def object_points_in_object_frame(
+    points0: np.ndarray,
+    segment0: np.ndarray,
+    object_pose0: np.ndarray,
+    segment_id: int,
+    num_query: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """The tracked object's frame-0 points, expressed in its own frame.
+
+    Args:
+      points0: (N, 3) world points at frame 0; segment0: (N,) entity ids.
+      object_pose0: (7,) [xyz, qxyzw] object pose at frame 0.
+      segment_id: entity id of the tracked object.
+      num_query: how many points to keep (repeats when fewer are visible).
+      rng: the dataset-seeded generator choosing the points.
+    Returns:
+      (num_query, 3) points in the object frame.
+    """
+    mask = np.asarray(segment0) == segment_id
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        raise ValueError(
+            f"no point of segment {segment_id} at frame 0: the tracked object is not visible"
+        )
+    chosen = rng.choice(idx, size=num_query, replace=idx.size < num_query)
+    r = _quat_to_matrix(np.asarray(object_pose0[3:7], np.float64))
+    local = (np.asarray(points0[chosen], np.float64) - object_pose0[:3]) @ r
+    return local
+
+
+def carry_points(local: np.ndarray, object_pose: np.ndarray) -> np.ndarray:
+    """Object-frame points to world at every frame.
+
+    local: (Nq, 3); object_pose: (T, 7). Returns (T, Nq, 3).
+    """
+    r = _quat_to_matrix(np.asarray(object_pose[:, 3:7], np.float64))  # (T, 3, 3)
+    return np.einsum("tij,nj->tni", r, local) + object_pose[:, None, :3]
+
+
+def pointflow_targets(tracks: np.ndarray, next_kf: np.ndarray) -> np.ndarray:
+    """tracks: (T, Nq, 3) world query points per frame; next_kf: (T, K) -> (T, K, Nq, 3)."""
+    return np.asarray(tracks)[next_kf]
