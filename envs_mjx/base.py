@@ -64,6 +64,8 @@ class TaskDef(NamedTuple):
         dict returned by `contact_summary`.
       expert: (config, scene_info, state) -> (T, 2, 8) plan, T <= max_episode_steps.
       tracked_object: index of the object carrying the pointflow labels.
+      mocap: optional (config, info) -> (pos (k, 3), quat wxyz (k, 4)) placing the task's own
+        mocap bodies (markers such as a target area), in increasing mocap index order.
     """
 
     name: str
@@ -74,6 +76,7 @@ class TaskDef(NamedTuple):
     success: Callable
     expert: Callable
     tracked_object: int = 0
+    mocap: Callable | None = None
 
 
 def common_config() -> ml_collections.ConfigDict:
@@ -370,6 +373,9 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
     )
     mjx_model = mjx.put_model(mj_model)
     roles = geom_roles(mj_model, si)
+    task_mocap_ids = np.setdiff1d(np.arange(mj_model.nmocap), si.mocap_id)
+    if task_mocap_ids.size and task.mocap is None:
+        raise ValueError(f"task {task.name!r} adds mocap bodies but defines no mocap placement")
     cams = scene.default_cameras(config.camera_width, config.camera_height)
     ray_origins, ray_dirs = camera.stack_rays(cams)
     n = si.n_objects
@@ -414,10 +420,20 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         for j in range(n):  # static loop over a handful of objects
             adr = int(si.object_qpos_adr[j])
             qpos = qpos.at[adr : adr + 7].set(object_qpos[j])
+        mocap_pos = jnp.zeros((mj_model.nmocap, 3)).at[si.mocap_id].set(si.home_tcp_pos)
+        mocap_quat = (
+            jnp.zeros((mj_model.nmocap, 4))
+            .at[si.mocap_id]
+            .set(robot.xyzw_to_wxyz(jnp.asarray(si.home_tcp_quat, jnp.float32)))
+        )
+        if task_mocap_ids.size:
+            pos, quat = task.mocap(config, extra)
+            mocap_pos = mocap_pos.at[task_mocap_ids].set(pos)
+            mocap_quat = mocap_quat.at[task_mocap_ids].set(quat)
         data = mjx.make_data(mjx_model).replace(
             qpos=qpos,
-            mocap_pos=jnp.asarray(si.home_tcp_pos, jnp.float32),
-            mocap_quat=robot.xyzw_to_wxyz(jnp.asarray(si.home_tcp_quat, jnp.float32)),
+            mocap_pos=mocap_pos,
+            mocap_quat=mocap_quat,
             ctrl=jnp.full((mj_model.nu,), robot.FINGER_TRAVEL, jnp.float32),
         )
         # Poses and contacts are all a reset needs (observations, success); mjx.step recomputes
@@ -444,13 +460,15 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
 
     def physics(model: mjx.Model, data: mjx.Data, target: jax.Array) -> mjx.Data:
         """Runs the substeps with mocap targets interpolated from the previous target."""
-        pos0, quat0 = data.mocap_pos, data.mocap_quat
+        ids = si.mocap_id
+        pos0, quat0 = data.mocap_pos[ids], data.mocap_quat[ids]
         pos1, quat1 = target[:, :3], robot.xyzw_to_wxyz(target[:, 3:7])
 
         def substep(d, k):
             t = (k + 1.0) / substeps
             d = d.replace(
-                mocap_pos=pos0 + t * (pos1 - pos0), mocap_quat=nlerp_wxyz(quat0, quat1, t)
+                mocap_pos=d.mocap_pos.at[ids].set(pos0 + t * (pos1 - pos0)),
+                mocap_quat=d.mocap_quat.at[ids].set(nlerp_wxyz(quat0, quat1, t)),
             )
             return mjx.step(model, d), None
 

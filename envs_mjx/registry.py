@@ -11,6 +11,8 @@ from envs_mjx import base
 # Registered task name -> module under envs_mjx.tasks exporting TASK (a base.TaskDef).
 _TASK_MODULES = {
     "lift_ball": "envs_mjx.tasks.lift_ball",
+    "push_box": "envs_mjx.tasks.push_box",
+    "lift_tray": "envs_mjx.tasks.lift_tray",
 }
 ALL_TASKS: tuple[str, ...] = tuple(_TASK_MODULES)
 
@@ -27,7 +29,9 @@ def default_config(name: str) -> ml_collections.ConfigDict:
     return task_def(name).default_config()
 
 
-def load(name: str, config: ml_collections.ConfigDict | dict | None = None, **overrides) -> base.Env:
+def load(
+    name: str, config: ml_collections.ConfigDict | dict | None = None, **overrides
+) -> base.Env:
     """Builds the env of task ``name``.
 
     Args:

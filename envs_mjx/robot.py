@@ -281,7 +281,10 @@ def add_panda_arm(
         conaffinity=hand_aff,
     )
     hand.add_site(
-        name=f"{prefix}tcp", pos=_hand_to_link7([0, 0, TCP_OFFSET]), quat=mount_q, size=[0.005, 0, 0]
+        name=f"{prefix}tcp",
+        pos=_hand_to_link7([0, 0, TCP_OFFSET]),
+        quat=mount_q,
+        size=[0.005, 0, 0],
     )
     finger_geoms = []
     for side, sign in (("left", 1.0), ("right", -1.0)):

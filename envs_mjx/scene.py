@@ -76,7 +76,7 @@ def default_cameras(width: int = 48, height: int = 48) -> tuple[CameraSpec, ...]
     z = TABLE_TOP_Z
     size = {"width": width, "height": height}
     return (
-        CameraSpec("front", (1.45, 0.0, z + 0.65), (cx, cy, z + 0.1), fovy=50.0, **size),
+        CameraSpec("front", (1.45, 0.0, z + 0.75), (cx, cy, z + 0.2), fovy=55.0, **size),
         CameraSpec(
             "left_shoulder", (0.05, 0.85, z + 1.0), (cx + 0.1, cy - 0.1, z), fovy=50.0, **size
         ),

@@ -94,9 +94,7 @@ def expert(config, si, state) -> jax.Array:
     def both(offsets_y, z, openness):
         return jnp.stack(
             [
-                common.arm_pose(
-                    jnp.stack([ball[0], ball[1] + s * dy, z]), q, openness
-                )
+                common.arm_pose(jnp.stack([ball[0], ball[1] + s * dy, z]), q, openness)
                 for s, dy, q in zip(sides, offsets_y, quats, strict=True)
             ]
         )

@@ -101,12 +101,11 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
     return qpos[None], extra
 
 
-def mocap_targets(config, info) -> tuple[jax.Array, jax.Array]:
-    """Pose of the target plate's mocap body: (3,) position and (4,) wxyz quaternion."""
+def mocap(config, info) -> tuple[jax.Array, jax.Array]:
+    """Pose of the target plate's mocap body: (1, 3) position and (1, 4) wxyz quaternion."""
     del config
-    return info["target_pos"] * jnp.array([1.0, 1.0, 0.0]), common.yaw_quat_wxyz(
-        info["target_yaw"]
-    )
+    pos = info["target_pos"] * jnp.array([1.0, 1.0, 0.0])  # the plate geom carries the height
+    return pos[None], common.yaw_quat_wxyz(info["target_yaw"])[None]
 
 
 def footprint_inside(box_pose, half, target_xy, target_yaw, target_half) -> jax.Array:
@@ -189,4 +188,5 @@ TASK = base.TaskDef(
     success=success,
     expert=expert,
     tracked_object=0,
+    mocap=mocap,
 )
