@@ -145,7 +145,7 @@ def quat_mul_wxyz(a: jax.Array, b: jax.Array) -> jax.Array:
 
 def quat_conj_wxyz(q: jax.Array) -> jax.Array:
     """Conjugate (inverse of a unit quaternion), wxyz."""
-    return q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0])
 
 
 def nlerp_wxyz(q0: jax.Array, q1: jax.Array, t: jax.Array) -> jax.Array:
@@ -434,7 +434,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
             qpos=qpos,
             mocap_pos=mocap_pos,
             mocap_quat=mocap_quat,
-            ctrl=jnp.full((mj_model.nu,), robot.FINGER_TRAVEL, jnp.float32),
+            ctrl=jnp.zeros((mj_model.nu,)).at[si.finger_actuator].set(robot.FINGER_TRAVEL),
         )
         # Poses and contacts are all a reset needs (observations, success); mjx.step recomputes
         # everything else from qpos/qvel, and skipping the full forward halves reset's compile.
@@ -489,7 +489,8 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         if config.friction_grasp_only:
             grasp = jnp.zeros_like(grasp)
         eq_active = data.eq_active.at[grasp_eq_flat].set(grasp.reshape(-1))
-        data = data.replace(eq_active=eq_active, ctrl=robot.finger_ctrl(target[:, 7]))
+        ctrl = data.ctrl.at[si.finger_actuator].set(robot.finger_ctrl(target[:, 7]))
+        data = data.replace(eq_active=eq_active, ctrl=ctrl)
         model = mjx_model.replace(
             eq_data=mjx_model.eq_data.at[grasp_eq_flat].set(rows.reshape(-1, rows.shape[-1]))
         )

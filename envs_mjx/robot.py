@@ -57,7 +57,6 @@ PALM_HALF = (0.025, 0.095, 0.029)
 PALM_CENTER_Z = 0.030
 LINK_RADII = (0.065, 0.06, 0.06, 0.055, 0.055, 0.05, 0.05, 0.045)
 NUM_ARM_JOINTS = 7
-NUM_FINGER_JOINTS = 2
 # Index of the first link whose capsule may touch the table (forearm and wrist only).
 FIRST_TABLE_LINK = 4
 
@@ -221,7 +220,7 @@ def add_panda_arm(
     spec.worldbody.add_geom(
         name=f"{prefix}link0",
         type=c.mjGEOM_CAPSULE,
-        fromto=np.concatenate([base, base + [0.0, 0.0, 0.2]]),
+        fromto=np.concatenate([base, base + [0.0, 0.0, 0.26]]),
         size=[LINK_RADII[0], 0, 0],
         rgba=link_rgba,
         contype=0,
@@ -375,7 +374,7 @@ def wxyz_to_xyzw(q: jax.Array) -> jax.Array:
 
 
 def normalize_quat(q: jax.Array) -> jax.Array:
-    """Unit quaternion (any order) with a safe fallback to identity-ish for zero input."""
+    """(..., 4) unit quaternion (xyzw); an all-zero input becomes the identity (0, 0, 0, 1)."""
     norm = jnp.linalg.norm(q, axis=-1, keepdims=True)
     return jnp.where(norm > 1e-8, q / jnp.maximum(norm, 1e-8), jnp.zeros_like(q).at[..., -1].set(1))
 

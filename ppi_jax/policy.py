@@ -327,3 +327,31 @@ def load_policy_spec(directory: str):
     base = presets.model_config(cfg_dict.get("preset", "paper"), cfg_dict.get("variant", "ppi"))
     base.update(cfg_dict)
     return base, nrm
+
+
+def load_policy(workdir: str, which: str | int = "best", ema: bool = True):
+    """Rebuilds a ready-to-sample policy from a training run directory alone.
+
+    Reads ``model_config.json`` and ``normalizer.json`` (``save_policy_spec``)
+    and restores the weights from ``workdir/checkpoints`` against the abstract
+    parameters of ``jax.eval_shape(policy.init, ...)`` (nothing is initialised).
+
+    Args:
+      workdir: a directory written by ``ppi_jax.train.train_and_evaluate``.
+      which: ``"best"`` (lowest validation loss), ``"latest"`` or a step.
+      ema: the EMA weights (what is deployed) or the raw ones.
+    Returns:
+      (policy, params): ``policy.sample(params, obs, key)`` is ready to call.
+    """
+    from ppi_jax import checkpoint  # Orbax is needed only when reading checkpoints.
+
+    cfg, nrm = load_policy_spec(workdir)
+    policy = make_policy(cfg, nrm)
+    obs = example_batch(cfg, 1, with_targets=False)
+    abstract = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    abstract = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract
+    )
+    params, _ = checkpoint.restore_params(workdir, abstract, which=which, ema=ema)
+    return policy, params

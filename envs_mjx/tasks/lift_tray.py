@@ -126,8 +126,11 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
         (0, 0, 0),
         (h, h, h),
         (0.95, 0.75, 0.1, 1.0),
-        bits.obj,
-        bits.object_affinity | TRAY_BIT,
+        # contype 0: the item collides only through its own affinity (table, floor, tray), not
+        # with the hands, which the task never needs; skipping those six box-box pairs saves
+        # a sixth of the contact rows.
+        0,
+        bits.support | TRAY_BIT,
         mass=config.item_mass,
         friction=[1.0, 0.005, 0.0001],
     )

@@ -234,3 +234,25 @@ def test_command_line_entry_point(env, tmp_path, monkeypatch, capsys):
     assert "--overwrite" in capsys.readouterr().err
     assert cli.main(argv + ["--seed", "1", "--overwrite"]) == 0
     assert cli.main(argv + ["--episodes", "40", "--seed", "1", "--max_attempts", "4"]) == 1
+
+
+@pytest.mark.slow
+def test_lift_ball_demos_are_deterministic(tmp_path):
+    """Real env: the stored layout, and the same seed gives the same bits."""
+    from envs_mjx import registry
+
+    env = registry.load("lift_ball", num_points=64)
+    kwargs = {"batch": 2, "settle_steps": 3, "max_attempts": 4}
+    first = generate(env, tmp_path / "a.zarr", num_episodes=2, seed=0, **kwargs)
+    generate(env, tmp_path / "b.zarr", num_episodes=2, seed=0, **kwargs)
+    assert first["num_episodes"] >= 1, "the lift_ball expert failed every attempt"
+    assert_same_arrays(all_arrays(tmp_path / "a.zarr"), all_arrays(tmp_path / "b.zarr"))
+    demo = demos.read_demos(str(tmp_path / "a.zarr"))
+    frames = demo["num_frames"]
+    assert demo["data"]["points"].shape == (frames, 64, 3)
+    assert demo["data"]["colors"].dtype == np.uint8
+    assert demo["data"]["segment"].dtype == np.int16
+    assert demo["data"]["segment"].max() <= 2 + env.n_objects
+    assert demo["data"]["joint_pos"].shape == demo["data"]["joint_vel"].shape == (frames, 18)
+    assert demo["data"]["object_pose"].shape == (frames, env.n_objects, 7)
+    assert demo["attrs"]["task"] == "lift_ball" and demo["attrs"]["env_config"]["num_points"] == 64

@@ -1,9 +1,22 @@
-"""Regression test: ``jit(lax.scan(vmap(mjx.step)))`` at batch 64 finishes on CPU.
+"""Regression test: ``jit(lax.scan(vmap(mjx.step)))`` finishes on CPU at large batch.
 
-jax 0.10.2 hangs on CPU in exactly this pattern at batch >= 64 (0.10.1 runs it),
-and every batched rollout of the benchmark has this shape, so pyproject excludes
-0.10.2. The compiled program runs in a subprocess with a time limit: a hang
-fails the test instead of freezing the test session.
+Every batched rollout of the benchmark has this shape. XLA's CPU runtime in
+jax 0.10.x can deadlock in it: all threads end up waiting on futexes, CPU time
+stops, the call never returns. It is random per execution and more likely at
+larger batch. Measured on the 2-core dev machine with the scene below (10
+steps per call, compiled once, executed repeatedly):
+
+* jax 0.9.2: no hang in 40 calls at batch 256 and 40 at batch 1024;
+* jax 0.10.0: hung in call 13 at batch 256;
+* jax 0.10.1: 150 calls fine at batch 64; hung in call 16 at batch 128, and
+  within 4-16 calls at batch 256 (also with --xla_cpu_use_xnnpack=false,
+  --xla_cpu_multi_thread_eigen=false or synchronous dispatch);
+* jax 0.10.2: 150 calls fine at batch 64; hung in the first call at 128 and 256.
+
+pyproject excludes 0.10.2 (reported hanging at batch >= 64 elsewhere). The
+default test runs batch 64; the slow one (batch 256) is the one that catches
+the 0.10.x deadlock here. Each runs in a subprocess with a time limit, so a
+hang fails the test instead of freezing the session.
 """
 
 from __future__ import annotations
@@ -14,15 +27,18 @@ import sys
 import textwrap
 
 import jax
+import pytest
 
 TIME_LIMIT_S = 240
-BATCH = 64
 NUM_STEPS = 10
 
 # A contact-rich little scene: free boxes and spheres dropped onto a plane and
 # onto each other, so the step runs collision detection and the solver.
+# argv: batch, number of calls of the compiled function.
 SCRIPT = textwrap.dedent(
     f"""
+    import sys
+
     import jax
     import jax.numpy as jnp
     import mujoco
@@ -42,45 +58,54 @@ SCRIPT = textwrap.dedent(
     </mujoco>
     '''
 
+    batch, calls = int(sys.argv[1]), int(sys.argv[2])
     mj_model = mujoco.MjModel.from_xml_string(XML)
     model = mjx.put_model(mj_model)
     rng = np.random.default_rng(0)
-    qpos = np.tile(mj_model.qpos0, ({BATCH}, 1))
-    qpos[:, 0:3] += rng.uniform(-0.02, 0.02, ({BATCH}, 3))  # distinct envs
+    qpos = np.tile(mj_model.qpos0, (batch, 1))
+    qpos[:, 0:3] += rng.uniform(-0.02, 0.02, (batch, 3))  # distinct envs
     data = jax.vmap(lambda q: mjx.make_data(model).replace(qpos=q))(jnp.asarray(qpos))
 
     def run(data):
         step = jax.vmap(mjx.step, in_axes=(None, 0))
         return jax.lax.scan(lambda d, _: (step(model, d), None), data, length={NUM_STEPS})[0]
 
-    out = jax.block_until_ready(jax.jit(run)(data))
+    compiled = jax.jit(run).lower(data).compile()
+    for call in range(calls):  # the deadlock is random per call: give it chances
+        out = jax.block_until_ready(compiled(data))
+        print("call", call, flush=True)
     qpos = np.asarray(out.qpos)
-    assert qpos.shape == ({BATCH}, mj_model.nq), qpos.shape
+    assert qpos.shape == (batch, mj_model.nq), qpos.shape
     assert np.isfinite(qpos).all() and np.isfinite(np.asarray(out.qvel)).all()
     assert not np.allclose(qpos, np.asarray(data.qpos)), "the scene did not move"
-    print("FINISHED", jax.__version__)
+    print("FINISHED", jax.__version__, flush=True)
     """
 )
 
 
-def test_installed_jax_is_not_the_hanging_release():
+def test_installed_jax_is_not_the_excluded_release():
     assert jax.__version__ != "0.10.2", "jax 0.10.2 hangs in jit(scan(vmap(mjx.step))) on CPU"
 
 
-def test_jit_scan_vmap_mjx_step_at_batch_64_finishes():
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+@pytest.mark.parametrize(
+    "batch,calls",
+    [(64, 20), pytest.param(256, 40, marks=pytest.mark.slow)],
+)
+def test_jit_scan_vmap_mjx_step_finishes(batch, calls):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
+    command = [sys.executable, "-c", SCRIPT, str(batch), str(calls)]
     try:
         done = subprocess.run(
-            [sys.executable, "-c", SCRIPT],
-            capture_output=True,
-            text=True,
-            timeout=TIME_LIMIT_S,
-            env=env,
+            command, capture_output=True, text=True, timeout=TIME_LIMIT_S, env=env
         )
     except subprocess.TimeoutExpired as error:
+        output = error.stdout.decode() if isinstance(error.stdout, bytes) else error.stdout or ""
+        finished_calls = output.count("call ")
         raise AssertionError(
-            f"jit(scan(vmap(mjx.step))) at batch {BATCH} did not finish in {TIME_LIMIT_S} s "
-            f"(jax {jax.__version__}); jax 0.10.2 hangs here"
+            f"jit(scan(vmap(mjx.step))) at batch {batch} hung after {finished_calls} of "
+            f"{calls} calls ({TIME_LIMIT_S} s limit, jax {jax.__version__}); see this "
+            "module's docstring: jax 0.10.x deadlocks here, 0.9.2 does not"
         ) from error
     assert done.returncode == 0, done.stderr[-3000:]
     assert "FINISHED" in done.stdout, done.stdout[-3000:]
+    assert done.stdout.count("call ") == calls

@@ -360,3 +360,41 @@ def test_bad_inputs_raise_clear_errors(env):
         rollout_episodes(env, short, None, jax.random.PRNGKey(0), 6, 1)
     with pytest.raises(ValueError, match="policy must be"):
         rollout(env, "not a policy", None, key, 1, 6, 1)
+
+
+@pytest.mark.slow
+def test_expert_rollout_on_lift_ball():
+    """The real env through the rollout: the expert's plan runs, tallies match the steps."""
+    from envs_mjx import registry
+
+    env = registry.load("lift_ball", num_points=64)
+    key, num_envs, steps = jax.random.key(0), 2, env.max_episode_steps
+    out = rollout(env, expert_policy(env), None, key, num_envs, steps, 10, return_trajectory=True)
+    traj = out["trajectory"]
+    assert traj["obs"]["points"].shape == (num_envs, steps, 64, 3)
+    assert traj["obs"]["proprio"].shape == (num_envs, steps, 2, 8)
+    assert traj["info"]["object_pose"].shape == (num_envs, steps, env.n_objects, 7)
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(traj) if x.dtype.kind == "f")
+    np.testing.assert_array_equal(
+        traj["info"]["step"], np.broadcast_to(np.arange(steps), (2, steps))
+    )
+    for i in range(num_envs):
+        reset_key = jax.random.split(jax.random.fold_in(key, i), 3)[0]
+        plan = np.asarray(env.expert_plan(env.reset(reset_key)))
+        action = traj["action"][i]
+        np.testing.assert_allclose(action[..., [0, 1, 2, 7]], plan[..., [0, 1, 2, 7]], atol=1e-5)
+        # Quaternions up to sign: near a half turn the eager and jitted reset can
+        # pick opposite signs of the same rotation.
+        sign = np.sign(np.sum(action[..., 3:7] * plan[..., 3:7], axis=-1, keepdims=True))
+        np.testing.assert_allclose(action[..., 3:7], sign * plan[..., 3:7], atol=1e-5)
+    hits = np.asarray(traj["metrics"]["success"]) > 0.5
+    np.testing.assert_array_equal(out["success"], hits.any(1))
+    np.testing.assert_array_equal(
+        out["steps_to_success"], np.where(hits.any(1), hits.argmax(1) + 1, -1)
+    )
+    np.testing.assert_array_equal(out["final_success"], hits[:, -1])
+    np.testing.assert_allclose(
+        out["metrics"]["table_contacts_mean"],
+        np.mean(traj["metrics"]["table_contacts"], 1),
+        rtol=1e-5,
+    )

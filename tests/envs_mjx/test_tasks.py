@@ -4,13 +4,15 @@ The expert test compiles one batched rollout per task (reset + step + plan in on
 and runs a full episode on 4 seeds; that compile dominates (about a minute per task on CPU).
 """
 
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
 
-import envs_mjx
 from envs_mjx import base, registry
 from envs_mjx.rollout import expert_policy, rollout
 
@@ -19,7 +21,17 @@ TASKS = registry.ALL_TASKS
 
 def test_registry_lists_the_first_three_tasks():
     assert set(TASKS) >= {"lift_ball", "push_box", "lift_tray"}
-    assert envs_mjx.ALL_TASKS == TASKS
+
+
+def test_package_reexports_the_api():
+    # In a fresh interpreter: under pytest the tests/envs_mjx folder shadows the package name.
+    code = (
+        "import envs_mjx, envs_mjx.registry as r; "
+        "assert envs_mjx.ALL_TASKS == r.ALL_TASKS; "
+        "assert all(callable(f) for f in (envs_mjx.load, envs_mjx.rollout)); "
+        "assert envs_mjx.State is envs_mjx.base.State"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
 
 
 def test_unknown_task_lists_all_tasks():
