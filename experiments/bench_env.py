@@ -85,7 +85,7 @@ def bench_physics(env, data, steps: int, repeats: int) -> dict:
         return jax.lax.scan(lambda d, _: (batched_step(model, d), None), data, length=steps)[0]
 
     compiled, compile_s = compile_timed(run, data)
-    jax.block_until_ready(compiled(data))  # warm-up
+    final = jax.block_until_ready(compiled(data))  # warm-up
     seconds = timed_median(lambda: compiled(data), repeats)
     batch = int(data.qpos.shape[0])
     return {
@@ -93,6 +93,7 @@ def bench_physics(env, data, steps: int, repeats: int) -> dict:
         "seconds": seconds,
         "steps": steps,
         "physics_steps_per_s": batch * steps / seconds,
+        "final_qpos": np.asarray(final.qpos),  # dropped from the JSON
     }
 
 
@@ -119,13 +120,30 @@ def bench_control(env, states, steps: int, repeats: int) -> dict:
     }
 
 
+def host_datas(model: mujoco.MjModel, data) -> list[mujoco.MjData]:
+    """One C ``MjData`` per env holding the batched MJX state (time, qpos, qvel, act,
+    controls, mocap targets, weld switches); derived quantities are recomputed by C."""
+    fields = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "eq_active")
+    arrays = {name: np.asarray(getattr(data, name)) for name in fields}
+    datas = []
+    for i in range(arrays["qpos"].shape[0]):
+        d = mujoco.MjData(model)
+        for name in fields:
+            if name == "time":
+                d.time = float(arrays[name][i])
+            else:
+                getattr(d, name)[:] = arrays[name][i]
+        datas.append(d)
+    return datas
+
+
 def bench_c_mujoco(env, data, steps: int, repeats: int, threads: int) -> dict:
     """C MuJoCo from the same states: ``mujoco.rollout`` on ``threads`` threads."""
     model = env.mj_model
-    host_datas = mjx.get_data(model, data)  # one MjData per env
+    datas = host_datas(model, data)
     full = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    initial = np.stack([_get_state(model, d, full) for d in host_datas])  # (B, nstate)
-    control = np.stack([_get_state(model, d, C_CONTROL_SPEC) for d in host_datas])[:, None]
+    initial = np.stack([_get_state(model, d, full) for d in datas])  # (B, nstate)
+    control = np.stack([_get_state(model, d, C_CONTROL_SPEC) for d in datas])[:, None]
     workers = [mujoco.MjData(model) for _ in range(threads)]
 
     def run():
@@ -141,7 +159,9 @@ def bench_c_mujoco(env, data, steps: int, repeats: int, threads: int) -> dict:
         "seconds": seconds,
         "steps": steps,
         "threads": threads,
-        "physics_steps_per_s": len(host_datas) * steps / seconds,
+        "physics_steps_per_s": len(datas) * steps / seconds,
+        # FULLPHYSICS state = [time, qpos, qvel, act, ...]
+        "final_qpos": state[:, -1, 1 : 1 + model.nq],  # dropped from the JSON
     }
 
 
@@ -171,6 +191,13 @@ def run_benchmark(args: argparse.Namespace) -> dict:
             row["c_over_mjx"] = (
                 row["c_mujoco"]["physics_steps_per_s"] / row["physics"]["physics_steps_per_s"]
             )
+            # Same scene, same start: C and MJX should end close after a few steps
+            # (they differ in contact and solver numerics, so not bit for bit).
+            c_qpos = row["c_mujoco"].pop("final_qpos")
+            row["c_mjx_max_qpos_diff"] = float(
+                np.max(np.abs(c_qpos - row["physics"]["final_qpos"]))
+            )
+        row["physics"].pop("final_qpos")
         rows.append(row)
         print_row(row, header=len(rows) == 1)
     return {
