@@ -36,7 +36,9 @@ CASES = {
     "simple_ddim5": ("simple", "ddim", 5, (1, 64)),
     "cpu_ddim10": ("cpu", "ddim", 10, (1, 64)),
 }
-CPU_DEFAULT = ("cpu_ddim10", "simple_ddim5", "paper_ddim20")
+# On a CPU the default run stays in minutes: the small presets only, the
+# paper-size model at batch 1 when asked for with --cases.
+CPU_DEFAULT = {"cpu_ddim10": (1, 64), "simple_ddim5": (1,)}
 
 
 def bench_case(name, batches, repeats, dtype):
@@ -105,12 +107,15 @@ def main(argv=None):
     ap.add_argument("--out", default="bench_inference.json")
     args = ap.parse_args(argv)
     backend = jax.default_backend()
+    per_case = {}
     if args.cases == "all":
         cases = list(CASES)
     elif args.cases:
         cases = args.cases.split(",")
     else:
         cases = list(CASES) if backend == "gpu" else list(CPU_DEFAULT)
+        if backend != "gpu" and not args.batches:
+            per_case = CPU_DEFAULT
     unknown = [c for c in cases if c not in CASES]
     if unknown:
         raise SystemExit(f"unknown cases {unknown}; valid: {list(CASES)}")
@@ -121,7 +126,7 @@ def main(argv=None):
     print(" | ".join(HEADER))
     rows = []
     for c in cases:
-        rows += bench_case(c, batches, args.repeats, args.dtype)
+        rows += bench_case(c, batches or per_case.get(c), args.repeats, args.dtype)
     result = dict(machine=machine, jax=jax.__version__, dtype=args.dtype, rows=rows)
     with open(args.out, "w") as f:
         json.dump(result, f, indent=2)
