@@ -1,0 +1,164 @@
+"""PPI training configs: ``get_config("TASK,PRESET,VARIANT")``.
+
+The argument is a comma-separated list of a task (``envs_mjx.ALL_TASKS``), a
+model preset (``cpu``, ``simple``, ``paper``) and an ablation variant (``ppi``,
+``continuous``, ``keyframe``, ``continuous_on_keypose``,
+``continuous_on_pointflow``), in any order; missing parts default to
+``lift_ball``, ``paper`` and ``ppi``. No argument at all is the CPU demo
+``lift_ball,cpu``.
+
+Launch (``experiments/train.py`` generates the demonstrations when the store
+is missing, trains, checkpoints, then evaluates closed loop)::
+
+    # CPU demo, the default: 2 CPU cores, about 15 minutes (measured in the README)
+    python -m experiments.train
+    # same, explicit, with overrides
+    python -m experiments.train --config=experiments/configs/ppi.py:lift_ball,cpu \\
+        --config.train.num_steps=2000 --workdir=runs/lift_ball_cpu
+    # paper-size model on a GPU: 100 demos, 6144-point clouds, batch 64
+    python -m experiments.train --config=experiments/configs/ppi.py:lift_ball,paper \\
+        --workdir=runs/lift_ball_paper
+    # an ablation
+    python -m experiments.train --config=experiments/configs/ppi.py:push_box,paper,continuous
+
+Expected results: ``lift_ball,cpu`` reaches the success rate reported in the
+README (target >= 50 %) from 48 demonstrations in about 15 minutes on 2 CPU
+cores. ``paper`` presets train 30k steps of batch 64 (about 300 epochs of 100
+demonstrations); at the 1,000 samples/s target of one H100 that is about
+half an hour, then 100 closed-loop episodes.
+
+Features are the point colours (``model.feature_dim = 3``) and the language
+input is the one-hot instruction id (``model.lang_dim`` wide), so no
+pretrained encoder is needed.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from ppi_jax import presets, train
+
+DEFAULT_ARG = "lift_ball,cpu"
+DEFAULT_TASK, DEFAULT_PRESET, DEFAULT_VARIANT = "lift_ball", "paper", "ppi"
+
+
+def known_tasks() -> tuple[str, ...]:
+    from envs_mjx import registry  # MuJoCo import only when a config is built
+
+    return tuple(registry.ALL_TASKS)
+
+
+def parse_arg(arg: str | None) -> tuple[str, str, str]:
+    """``"push_box,paper,continuous"`` -> (task, preset, variant); see the module docstring."""
+    arg = DEFAULT_ARG if arg is None or arg == "" else arg
+    task, preset, variant = DEFAULT_TASK, DEFAULT_PRESET, DEFAULT_VARIANT
+    tasks = known_tasks()
+    seen: dict[str, str] = {}
+    for token in (t.strip() for t in arg.split(",")):
+        if token in tasks:
+            kind = "task"
+        elif token in presets.PRESETS:
+            kind = "preset"
+        elif token in presets.VARIANTS:
+            kind = "variant"
+        else:
+            raise ValueError(
+                f"config argument {arg!r}: unknown part {token!r}; tasks {tasks}, presets "
+                f"{presets.PRESETS}, variants {tuple(presets.VARIANTS)}"
+            )
+        if kind in seen:
+            raise ValueError(f"config argument {arg!r} names two {kind}s: {seen[kind]}, {token}")
+        seen[kind] = token
+    task = seen.get("task", task)
+    preset = seen.get("preset", preset)
+    variant = seen.get("variant", variant)
+    return task, preset, variant
+
+
+def cpu_model(variant: str) -> ml_collections.ConfigDict:
+    """The ``cpu`` preset narrowed further so the CPU demo trains in minutes on 2 cores.
+
+    Width 48 (4 heads of 12), 256 cloud points, PointNet++ 64 -> 16 scene
+    tokens, 32 query points, a 16-step chunk (4 keyposes), 100 diffusion
+    steps, DDIM 10 at inference.
+    """
+    m = presets.model_config("cpu", variant)
+    m.width = 48
+    m.num_heads = 4
+    m.ffn_hidden = 48
+    m.state_hidden = 48
+    m.num_points = 256
+    m.horizon = 16
+    m.sa_levels = [
+        dict(num_centroids=64, radius=0.06, nsample=16, mlp=(32, 32, 64)),
+        dict(num_centroids=16, radius=0.12, nsample=16, mlp=(64, 64, 48)),
+    ]
+    # 100 training steps of the paper's 1e-4..0.02 scaled-linear betas leave
+    # abar_T = 0.48: training never sees pure noise, yet sampling starts from it
+    # (measured: 37.5 % success). Ten times the betas, the 1000-step schedule
+    # coarsened tenfold, end at abar_T = 5e-4 like the paper's (7e-4).
+    m.diffusion.beta_start = 1e-3
+    m.diffusion.beta_end = 0.2
+    return m
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    """The full config of a task / preset / variant (see the module docstring)."""
+    task, preset, variant = parse_arg(arg)
+    c = train.default_config()
+    c.task = task
+    c.model = cpu_model(variant) if preset == "cpu" else presets.model_config(preset, variant)
+    c.model.feature_dim = 3  # colours
+    # Targets lie in [-1, 1] after normalisation (the normaliser is fitted to
+    # them): clipping the x0 estimates removes rare divergent samples (seen as
+    # metre-sized outliers without it).
+    c.model.diffusion.clip_sample = 1.0
+    num_points = int(c.model.num_points)
+    c.data.path = f"data/{task}.zarr" if num_points <= 2048 else f"data/{task}_{num_points}.zarr"
+    c.demos = ml_collections.ConfigDict(
+        dict(
+            generate=True,  # make the store (or finish an interrupted one) when short
+            num_episodes=100,
+            batch=16,
+            seed=0,
+            settle_steps=10,
+            num_points=max(2048, num_points),  # env cloud size; the trainer subsamples
+        )
+    )
+    c.eval = ml_collections.ConfigDict(
+        dict(
+            num_episodes=100,
+            max_steps=0,  # 0: the env's episode limit
+            replan_every=10,  # env steps executed per predicted chunk
+            seed=1,
+            which="best",  # checkpoint: best | latest
+            ema=True,
+            sampler="",  # "": the model's (ddpm | ddim)
+            num_inference_steps=0,  # 0: the model's
+        )
+    )
+    if task == "lift_ball":
+        from envs_mjx.scene import TABLE_TOP_Z
+
+        # The table top is ~77 % of the cloud and says nothing about a ball to
+        # lift: draw the policy's points from above it (the ball then holds
+        # ~8 % of them instead of ~2 %).
+        c.data.crop_lo = (0.12, -0.60, TABLE_TOP_Z + 0.01)
+        c.data.crop_hi = (0.92, 0.60, 1.50)
+    c.run_name = f"{task}_{preset}_{variant}"
+    if preset == "cpu":
+        c.demos.num_episodes = 64
+        c.train.update(
+            batch_size=32,
+            num_steps=1200,
+            learning_rate=1e-3,
+            warmup_steps=100,
+            log_every=50,
+            checkpoint_every=500,
+            val_batches=4,
+        )
+        c.eval.update(num_episodes=24, replan_every=8)
+    else:
+        c.train.update(num_steps=30_000, checkpoint_every=2_000)
+    c.lock()
+    return c

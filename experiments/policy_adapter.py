@@ -1,0 +1,108 @@
+"""Env state -> PPI observation, PPI chunk -> env actions: a policy for envs_mjx.rollout.
+
+The PPI policy (ppi_jax) sees a batch of observations ``points, features,
+proprio, query_points, lang``; an envs_mjx rollout calls a policy on ONE env
+state. This adapter builds the observation the way ``ppi_jax.data`` builds
+training samples:
+
+- ``points``/``features``: ``model.num_points`` points drawn uniformly without
+  replacement from the env's cloud (inside the training crop box
+  ``data.crop_lo/hi`` when one is set), features = colours quantised to 8
+  bits like the stored demonstrations;
+- ``query_points``: ``model.num_query`` points of the tracked object
+  (segment ``3 + env.tracked_object``) in the FIRST frame of the episode,
+  chosen once in ``init`` and kept in the rollout carry;
+- ``lang``: the one-hot instruction id, zero-padded to ``model.lang_dim``;
+- ``proprio``: the hands' current poses.
+
+The policy's chunk ``(2, H, 8)`` starts with the current pose (index 0), so
+the env receives ``actions[1:]`` as ``(H - 1, 2, 8)``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs_mjx.rollout import Policy as RolloutPolicy
+from ppi_jax import pointcloud
+
+OBJECT_SEGMENT_OFFSET = 3
+
+
+def instruction_one_hot(instruction: jax.Array, lang_dim: int) -> jax.Array:
+    """() int instruction id -> (lang_dim,) one-hot (all zeros if out of range)."""
+    return jax.nn.one_hot(instruction, lang_dim, dtype=jnp.float32)
+
+
+def quantise_colors(colors: jax.Array) -> jax.Array:
+    """Colours in [0, 1] rounded to 8 bits, as the demonstration store keeps them."""
+    return jnp.round(jnp.clip(colors, 0.0, 1.0) * 255.0) / 255.0
+
+
+def query_points(points, segment, segment_id: int, num_query: int, key) -> jax.Array:
+    """(N, 3), (N,) -> (num_query, 3) points of one entity (uniform, distinct when possible)."""
+    idx = pointcloud.sample_valid(key, segment == segment_id, num_query)
+    return points[idx]
+
+
+def observation(state, queries: jax.Array, cfg, key: jax.Array, crop=None) -> dict:
+    """One env state -> a batch-of-one PPI observation (shapes of ``policy.expected_shapes``).
+
+    ``crop``: optional ``(lo, hi)`` box the points are drawn from (``data.input_crop``).
+    """
+    obs = state.obs
+    n = obs["points"].shape[0]
+    if cfg.num_points > n:
+        raise ValueError(f"the env gives {n} points; model.num_points={cfg.num_points} needs more")
+    if crop is None:
+        valid = jnp.ones((n,), bool)
+    else:
+        valid = pointcloud.crop_mask(obs["points"], crop[0], crop[1])
+    idx = pointcloud.sample_valid(key, valid, cfg.num_points)
+    return {
+        "points": obs["points"][idx][None],
+        "features": quantise_colors(obs["colors"][idx])[None],
+        "proprio": obs["proprio"][None],
+        "query_points": queries[None],
+        "lang": instruction_one_hot(state.info["instruction"], cfg.lang_dim)[None],
+    }
+
+
+def chunk_to_env_actions(actions: jax.Array) -> jax.Array:
+    """(1, 2, H, 8) policy chunk -> (H - 1, 2, 8) env actions (index 0 is the current pose)."""
+    return jnp.swapaxes(actions[0], 0, 1)[1:]
+
+
+def make_rollout_policy(
+    policy,
+    tracked_object: int,
+    *,
+    crop=None,
+    sampler: str | None = None,
+    steps: int | None = None,
+) -> RolloutPolicy:
+    """Wraps a ``ppi_jax`` policy as an ``envs_mjx.rollout.Policy(init, act)``.
+
+    Args:
+      policy: ``ppi_jax.policy.Policy`` (e.g. from ``load_policy``).
+      tracked_object: the env's ``tracked_object``.
+      crop: the training input crop ``(lo, hi)`` (``ppi_jax.data.input_crop``) or None.
+      sampler, steps: override the model's sampler / number of denoising steps.
+    """
+    cfg = policy.config
+    segment_id = OBJECT_SEGMENT_OFFSET + int(tracked_object)
+
+    def init(params, state, key):
+        del params
+        return query_points(
+            state.obs["points"], state.obs["segment"], segment_id, cfg.num_query, key
+        )
+
+    def act(params, state, queries, key):
+        obs_key, sample_key = jax.random.split(key)
+        obs = observation(state, queries, cfg, obs_key, crop)
+        out = policy.sample(params, obs, sample_key, sampler=sampler, steps=steps)
+        return chunk_to_env_actions(out["actions"]), queries
+
+    return RolloutPolicy(init=init, act=act)

@@ -1,0 +1,234 @@
+"""Train a PPI policy on envs_mjx demonstrations, checkpoint it, evaluate it closed loop.
+
+    python -m experiments.train                     # CPU demo: lift_ball, cpu preset
+    python -m experiments.train --config=experiments/configs/ppi.py:push_box,paper \\
+        --config.train.num_steps=50000 --workdir=runs/push_box
+
+Steps: (1) if the demonstration store ``config.data.path`` is missing or holds
+fewer than ``config.demos.num_episodes`` episodes, generate (or finish) it
+with the task's scripted expert; (2) ``ppi_jax.train.train_and_evaluate``
+(resumes automatically from ``--workdir``); (3) load the policy back from the
+directory alone (``ppi_jax.policy.load_policy``), roll out
+``config.eval.num_episodes`` episodes with ``envs_mjx.rollout`` and print the
+success rate with a 95 % Wilson interval; ``workdir/eval.json`` keeps it.
+The config is checked before any work: unknown keys or bad values stop with
+a message naming them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+
+import ml_collections
+from absl import app, flags
+from ml_collections import config_flags
+
+from experiments.configs import ppi as ppi_configs
+
+CONFIG_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "ppi.py")
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", f"{CONFIG_FILE}:{ppi_configs.DEFAULT_ARG}", "training config (file:arg)"
+)
+_WORKDIR = flags.DEFINE_string("workdir", "", "run directory (default: runs/<config.run_name>)")
+_EVAL = flags.DEFINE_bool("eval", True, "evaluate closed loop after training")
+
+
+# ------------------------------------------------------------------------ checks
+def validate(config: ml_collections.ConfigDict) -> None:
+    """Everything ``train_and_evaluate`` does not check: task, demos, eval sections."""
+    from ppi_jax import train
+
+    if "task" not in config or config.task not in ppi_configs.known_tasks():
+        raise ValueError(f"config.task={config.get('task')!r}; valid: {ppi_configs.known_tasks()}")
+    reference = ppi_configs.get_config(f"{config.task},cpu")
+    extra = sorted(set(config.keys()) - set(reference.keys()))
+    if extra:
+        raise ValueError(f"unknown config key(s) {extra}; valid: {sorted(reference.keys())}")
+    for section in ("demos", "eval"):
+        train.check_keys(config[section], reference[section], f"{section}.")
+    train.validate_config(config)
+    d, e = config.demos, config.eval
+    for name in ("num_episodes", "batch", "settle_steps", "num_points"):
+        _positive_int(d[name], f"demos.{name}")
+    if d.num_points < config.model.num_points:
+        raise ValueError(
+            f"config.demos.num_points={d.num_points} < model.num_points="
+            f"{config.model.num_points}: the trainer subsamples the stored clouds"
+        )
+    for name in ("num_episodes", "replan_every"):
+        _positive_int(e[name], f"eval.{name}")
+    if e.replan_every >= config.model.horizon:
+        raise ValueError(
+            f"config.eval.replan_every={e.replan_every} must be < model.horizon="
+            f"{config.model.horizon} (index 0 of a chunk is the current pose)"
+        )
+    if e.which not in ("best", "latest"):
+        raise ValueError(f"config.eval.which={e.which!r}; valid: best, latest")
+    if e.sampler not in ("", "ddpm", "ddim"):
+        raise ValueError(f"config.eval.sampler={e.sampler!r}; valid: '', ddpm, ddim")
+    for name in ("max_steps", "num_inference_steps", "seed"):
+        if not isinstance(e[name], int) or e[name] < 0:
+            raise ValueError(f"config.eval.{name} must be an int >= 0, got {e[name]!r}")
+
+
+def _positive_int(value, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"config.{name} must be a positive int, got {value!r}")
+
+
+# ------------------------------------------------------------------------- steps
+def committed_episodes(path: str) -> int:
+    """Episodes committed in a demo store (0 if there is none)."""
+    import zarr
+
+    if not os.path.isfile(os.path.join(path, "zarr.json")):
+        return 0
+    return int(zarr.open_group(path, mode="r").attrs.get("num_episodes", 0))
+
+
+def ensure_demos(config, env=None, log=print) -> None:
+    """Generates (or completes) the demonstration store when it is short of episodes."""
+    path, d = config.data.path, config.demos
+    have = committed_episodes(path)
+    if have >= d.num_episodes or not d.generate:
+        return
+    from envs_mjx import demos, registry
+
+    env = env or registry.load(config.task, num_points=d.num_points)
+    log(f"generating {d.num_episodes} {config.task} demonstrations into {path} (have {have})")
+    start = time.perf_counter()
+    parent = os.path.dirname(os.path.abspath(path))
+    os.makedirs(parent, exist_ok=True)
+    summary = demos.generate_demos(
+        env, path, d.num_episodes, seed=d.seed, batch=d.batch, settle_steps=d.settle_steps
+    )
+    if not summary["complete"]:
+        raise RuntimeError(
+            f"the expert produced only {summary['num_episodes']} of {d.num_episodes} "
+            f"successful episodes in {summary['attempts']} attempts"
+        )
+    log(f"demonstrations ready in {time.perf_counter() - start:.0f} s")
+
+
+def eval_env(config):
+    """The env the demonstrations were made in (the store's env_config), or the task default."""
+    import zarr
+
+    from envs_mjx import registry
+
+    env_config = None
+    if os.path.isfile(os.path.join(config.data.path, "zarr.json")):
+        env_config = zarr.open_group(config.data.path, mode="r").attrs.get("env_config")
+    if env_config is None:
+        return registry.load(config.task, num_points=config.demos.num_points)
+    return registry.load(config.task, config=env_config)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    center = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, center - half), min(1.0, center + half)
+
+
+def evaluate(config, workdir: str, env=None, log=print) -> dict:
+    """Closed-loop success of the policy in ``workdir``; writes ``workdir/eval.json``."""
+    import jax
+    import numpy as np
+
+    from envs_mjx.rollout import rollout
+    from experiments import policy_adapter
+    from ppi_jax.data import input_crop
+    from ppi_jax.policy import load_policy
+
+    e = config.eval
+    env = env or eval_env(config)
+    policy, params = load_policy(workdir, which=e.which, ema=e.ema)
+    rollout_policy = policy_adapter.make_rollout_policy(
+        policy,
+        env.tracked_object,
+        crop=input_crop(config.data),
+        sampler=e.sampler or None,
+        steps=e.num_inference_steps or None,
+    )
+    max_steps = e.max_steps or env.max_episode_steps
+    start = time.perf_counter()
+    result = rollout(
+        env, rollout_policy, params, jax.random.PRNGKey(e.seed), e.num_episodes, max_steps,
+        e.replan_every,
+    )  # fmt: skip
+    success = np.asarray(jax.device_get(result["success"]))
+    wall = time.perf_counter() - start
+    lo, hi = wilson_interval(int(success.sum()), success.size)
+    report = {
+        "task": config.task,
+        "num_episodes": int(success.size),
+        "success_rate": float(success.mean()),
+        "success_ci95": [lo, hi],
+        "final_success_rate": float(np.mean(jax.device_get(result["final_success"]))),
+        "max_steps": int(max_steps),
+        "replan_every": int(e.replan_every),
+        "checkpoint": e.which,
+        "wall_s": wall,
+    }
+    with open(os.path.join(workdir, "eval.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    log(
+        f"{config.task}: success {100 * report['success_rate']:.1f}% "
+        f"({int(success.sum())}/{success.size}, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%) "
+        f"in {wall:.0f} s"
+    )
+    return report
+
+
+def _fmt(value, digits: int = 4) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def run(config, workdir: str, *, do_eval: bool = True, env=None, log=print) -> dict:
+    """demos -> train -> evaluate; returns ``{"train": summary, "eval": report, times}``."""
+    from ppi_jax import train
+
+    validate(config)
+    start = time.perf_counter()
+    ensure_demos(config, env=env, log=log)
+    t_demos = time.perf_counter()
+    summary = train.train_and_evaluate(config, workdir)
+    t_train = time.perf_counter()
+    log(
+        f"trained to step {summary['step']}: train loss {_fmt(summary['train_loss'])}, "
+        f"val loss {_fmt(summary['val_loss'])}, best step {summary['best_step']}, "
+        f"{_fmt(summary['samples_per_s'], 1)} samples/s, {t_train - t_demos:.0f} s"
+    )
+    out = {"train": summary, "demos_s": t_demos - start, "train_s": t_train - t_demos}
+    if do_eval:
+        out["eval"] = evaluate(config, workdir, env=env, log=log)
+    out["total_s"] = time.perf_counter() - start
+    log(f"total {out['total_s']:.0f} s")
+    return out
+
+
+def main(argv) -> int:
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    config = _CONFIG.value
+    workdir = _WORKDIR.value or os.path.join("runs", config.run_name)
+    try:
+        validate(config)
+    except ValueError as error:  # a bad config: the message names the key
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    run(config, workdir, do_eval=_EVAL.value)
+    return 0
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,154 @@
+"""Orbax checkpoints of training runs: keep the last and the best, resume, restore params.
+
+Layout of a run directory (``workdir``)::
+
+  workdir/config.json          the full training config
+  workdir/model_config.json    the model config   } ``policy.save_policy_spec``:
+  workdir/normalizer.json      the normaliser     } enough to rebuild the policy
+  workdir/metrics.jsonl        one JSON line per log step / validation
+  workdir/checkpoints/<step>/  Orbax composite checkpoints with items
+      params       the raw weights                  (StandardSave)
+      ema_params   the EMA weights                  (StandardSave)
+      opt_state    the optimizer state              (StandardSave)
+      progress     {"step", "val_loss", ...}        (JsonSave)
+
+Separate items let ``load_policy`` read one set of weights without knowing
+the optimizer's state structure.
+
+Saves are atomic (Orbax writes a temporary directory and renames it when the
+save has committed; an interrupted save leaves only a temporary directory,
+which is removed on the next start). The manager keeps the latest step and the
+step with the lowest ``val_loss``. Restoring always goes against an abstract
+state (``jax.eval_shape``), so arrays come back with the right shapes, dtypes
+and shardings without building a throwaway state first.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import orbax.checkpoint as ocp
+
+CHECKPOINT_DIR = "checkpoints"
+BEST_METRIC = "val_loss"
+
+
+def checkpoint_dir(workdir: str) -> str:
+    return os.path.join(os.path.abspath(workdir), CHECKPOINT_DIR)
+
+
+def make_manager(
+    workdir: str, *, read_only: bool = False, async_save: bool = True
+) -> ocp.CheckpointManager:
+    """A manager keeping the latest checkpoint and the best by ``val_loss`` (lowest)."""
+    keep = ocp.checkpoint_managers.AnyPreservationPolicy(
+        [
+            ocp.checkpoint_managers.LatestN(1),
+            ocp.checkpoint_managers.BestN(
+                get_metric_fn=lambda m: -float(m[BEST_METRIC]),
+                n=1,
+                keep_checkpoints_without_metrics=False,
+            ),
+        ]
+    )
+    directory = checkpoint_dir(workdir)
+    if read_only and not os.path.isdir(directory):
+        raise FileNotFoundError(f"{directory}: no checkpoints (is {workdir} a training run?)")
+    # A reader is not flagged read_only (Orbax then warns about overridden
+    # options on every load); it never saves, so it never deletes either.
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=keep,
+        best_fn=lambda m: float(m[BEST_METRIC]),
+        best_mode="min",
+        cleanup_tmp_directories=not read_only,
+        enable_async_checkpointing=async_save and not read_only,
+        create=not read_only,
+    )
+    return ocp.CheckpointManager(directory, options=options)
+
+
+def save(
+    manager: ocp.CheckpointManager,
+    step: int,
+    params: Any,
+    opt_state: Any,
+    ema_params: Any,
+    progress: dict,
+) -> bool:
+    """Saves one step; ``progress`` must hold a finite ``val_loss`` (ranks the best)."""
+    if BEST_METRIC not in progress:
+        raise ValueError(f"progress needs {BEST_METRIC!r} to rank checkpoints; got {progress}")
+    args = ocp.args.Composite(
+        params=ocp.args.StandardSave(params),
+        ema_params=ocp.args.StandardSave(ema_params),
+        opt_state=ocp.args.StandardSave(opt_state),
+        progress=ocp.args.JsonSave({"step": int(step), **progress}),
+    )
+    return manager.save(
+        int(step), args=args, metrics={BEST_METRIC: float(progress[BEST_METRIC])}, force=True
+    )
+
+
+def restore_training(
+    manager: ocp.CheckpointManager, abstract: dict, step: int | None = None
+) -> tuple[dict, dict]:
+    """Restores a full training state.
+
+    Args:
+      abstract: ``{"params", "opt_state", "ema_params"}`` of ShapeDtypeStructs
+        (with shardings), e.g. from ``jax.eval_shape``.
+      step: which step (default: the latest).
+    Returns:
+      (``{"params", "opt_state", "ema_params", "step"}``, the progress dict).
+    """
+    step = manager.latest_step() if step is None else int(step)
+    if step is None:
+        raise FileNotFoundError(f"{manager.directory}: no checkpoint to restore")
+    names = ("params", "opt_state", "ema_params")
+    out = manager.restore(
+        step,
+        args=ocp.args.Composite(
+            progress=ocp.args.JsonRestore(),
+            **{name: ocp.args.StandardRestore(abstract[name]) for name in names},
+        ),
+    )
+    progress = dict(out["progress"])
+    state = {name: out[name] for name in names}
+    state["step"] = int(progress["step"])
+    return state, progress
+
+
+def resolve_step(manager: ocp.CheckpointManager, which: str | int = "best") -> int:
+    """``"best"`` (lowest val_loss), ``"latest"`` or an explicit step -> a saved step."""
+    steps = manager.all_steps()
+    if not steps:
+        raise FileNotFoundError(f"{manager.directory}: no checkpoints")
+    if which == "best":
+        best = manager.best_step()
+        return manager.latest_step() if best is None else best
+    if which == "latest":
+        return manager.latest_step()
+    if isinstance(which, int) and not isinstance(which, bool):
+        if which not in steps:
+            raise ValueError(f"{manager.directory}: no checkpoint at step {which}; have {steps}")
+        return which
+    raise ValueError(f"which={which!r}; valid: 'best', 'latest' or a step in {steps}")
+
+
+def restore_params(
+    workdir: str, abstract_params: Any, which: str | int = "best", ema: bool = True
+) -> tuple[Any, int]:
+    """Restores the (EMA) weights of a run without its optimizer state.
+
+    Returns (params, step).
+    """
+    manager = make_manager(workdir, read_only=True)
+    try:
+        step = resolve_step(manager, which)
+        name = "ema_params" if ema else "params"
+        args = ocp.args.Composite(**{name: ocp.args.StandardRestore(abstract_params)})
+        params = manager.restore(step, args=args)[name]
+    finally:
+        manager.close()
+    return params, step

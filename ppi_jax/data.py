@@ -1,0 +1,790 @@
+"""Training data from demonstration stores: labels, cache, normaliser, split, batches.
+
+A demonstration store is a zarr group in the Diffusion Policy / DP3 replay
+layout (DESIGN.md section 3, written by ``envs_mjx.demos``):
+``data/<key>`` per-frame arrays concatenated over episodes (``points (T, N, 3)``,
+``colors (T, N, 3) uint8``, ``segment (T, N)``, ``proprio (T, 2, 8)``,
+``action (T, 2, 8)``, ``joint_vel (T, 2 * J)``, ``object_pose (T, n_obj, 7)``),
+``meta/episode_ends (E,)``, ``meta/instruction (E,)`` and root attributes
+(``format``, ``format_version``, ``seed``, ``tracked_object``, ``instructions``,
+``env_config``). This module reads that layout with zarr directly, so ppi_jax
+works on stores written by any robot without importing envs_mjx.
+
+Every timestep of every episode is a sample. Its inputs and targets:
+  points, features  (N', 3), (N', 3)  the cloud (optionally cropped to
+                    ``data.crop_lo/hi``) subsampled to ``model.num_points``;
+                    features are the colours in [0, 1]
+  proprio           (2, 8)            current hand poses
+  query_points      (Nq, 3)           tracked-object points at frame 0
+  lang              (Dl,)             one-hot instruction id, zero-padded to Dl
+  actions           (2, H, 8)         [current pose, action_t, action_t+1, ...]
+  keyposes          (2, K, 8)         commands at the next K keyframes
+  pointflow         (K, Nq, 3)        query points carried to the next K keyframes
+
+Labels (``ppi_jax.labels``) and per-episode position/feature bounds are
+computed once and cached beside the store as ``<store>.labels-<hash>.npz``
+(no pickle). The file holds a fingerprint of the store's attributes, episode
+ends and the label settings; a mismatch recomputes it. The normaliser is fitted
+on the training episodes' bounds (identical to ``normalize.fit`` on all their
+positions), or taken from the env's crop box.
+
+Batches are a pure function of ``(seed, step)``: epoch ``step // num_batches``
+shuffles the training frames with ``default_rng([seed, epoch])``, the last
+partial batch is dropped, and the point subsample of a batch uses its own
+seeded generator. A resumed run therefore sees exactly the data order of an
+uninterrupted one. :class:`Prefetcher` assembles batches on a host thread and
+records how long the consumer waited for them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue
+import threading
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from typing import Any, NamedTuple
+
+import numpy as np
+import zarr
+
+from ppi_jax import labels, normalize
+
+FORMAT_NAME = "ppi_jax.envs_mjx.demos"
+FORMAT_VERSION = 1
+CACHE_VERSION = 1
+# Segment ids of the store layout: 0 background, 1 left arm, 2 right arm, 3 + i object i.
+OBJECT_SEGMENT_OFFSET = 3
+REQUIRED_DATA = ("points", "colors", "segment", "proprio", "action", "joint_vel", "object_pose")
+NORMALIZER_MODES = ("data", "crop")
+# Stream ids that keep the seeded generators of different purposes apart.
+_SUBSAMPLE_STREAM = 1
+_VAL_STREAM = 2
+
+
+class LabelSettings(NamedTuple):
+    """Everything the cached labels depend on besides the store itself."""
+
+    horizon: int
+    num_keyposes: int
+    num_query: int
+    cooldown: int
+    pad_to: int
+    vel_threshold: float
+    arm_joints: int
+
+
+def label_settings(model_cfg, data_cfg) -> LabelSettings:
+    """Label settings of a model config (``presets.model_config``) and a data config."""
+    return LabelSettings(
+        horizon=int(model_cfg.horizon),
+        num_keyposes=int(model_cfg.num_keyposes),
+        num_query=int(model_cfg.num_query),
+        cooldown=int(data_cfg.cooldown),
+        pad_to=int(data_cfg.pad_to),
+        vel_threshold=float(data_cfg.vel_threshold),
+        arm_joints=int(data_cfg.arm_joints),
+    )
+
+
+# ----------------------------------------------------------------------------- reading
+def read_store(path: str) -> dict[str, Any]:
+    """Reads a demonstration store into memory.
+
+    Args:
+      path: the store's directory.
+    Returns:
+      ``data``: name -> (T, ...) numpy arrays (the committed frames only);
+      ``meta``: name -> (E,) arrays; ``attrs``: root attributes;
+      ``episode_ends``: (E,) int64.
+    Raises:
+      FileNotFoundError: nothing at ``path``.
+      ValueError: not a demo store, another format version, no episodes, missing
+        arrays or inconsistent lengths, unreadable chunks. The message names the
+        path and the problem.
+    """
+    if not os.path.exists(path):
+        raise FileNotFoundError(
+            f"{path}: no demonstration store here (generate one with "
+            "`python -m experiments.generate_demos --task TASK --episodes N --out PATH`)"
+        )
+    try:
+        root = zarr.open_group(path, mode="r")
+        attrs = dict(root.attrs)
+    except Exception as e:  # zarr raises several unrelated types for unreadable metadata
+        raise ValueError(f"{path}: not a readable zarr store ({type(e).__name__}: {e})") from e
+    if attrs.get("format") != FORMAT_NAME:
+        raise ValueError(
+            f"{path}: not a {FORMAT_NAME} store (attribute format={attrs.get('format')!r})"
+        )
+    if attrs.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: format_version {attrs.get('format_version')!r}, this reader reads "
+            f"version {FORMAT_VERSION}; regenerate the store"
+        )
+    try:
+        groups = {name: dict(root[name].arrays()) for name in ("data", "meta")}
+    except KeyError as e:
+        raise ValueError(f"{path}: corrupt store, group {e} is missing") from e
+    missing = [k for k in REQUIRED_DATA if k not in groups["data"]]
+    if "episode_ends" not in groups["meta"]:
+        missing.append("meta/episode_ends")
+    if missing:
+        raise ValueError(f"{path}: corrupt store, missing arrays {missing}")
+    try:
+        ends_all = np.asarray(groups["meta"]["episode_ends"][:], np.int64)
+        # The attribute counter is the commit record of an interrupted writer.
+        num_episodes = int(attrs.get("num_episodes", ends_all.shape[0]))
+        if num_episodes > ends_all.shape[0]:
+            raise ValueError(
+                f"attributes commit {num_episodes} episodes, episode_ends has {ends_all.shape[0]}"
+            )
+        ends = ends_all[:num_episodes]
+        if num_episodes == 0:
+            raise ValueError("it holds no episodes")
+        if np.any(np.diff(np.concatenate([[0], ends])) < 2):
+            raise ValueError(f"episode_ends {ends.tolist()} has an episode shorter than 2 frames")
+        num_frames = int(ends[-1])
+        data = {}
+        for name in REQUIRED_DATA:
+            array = groups["data"][name]
+            if array.shape[0] < num_frames:
+                raise ValueError(
+                    f"data/{name} has {array.shape[0]} frames, episode_ends needs {num_frames}"
+                )
+            data[name] = np.asarray(array[:num_frames])
+        meta = {name: np.asarray(a[:num_episodes]) for name, a in groups["meta"].items()}
+    except ValueError as e:
+        raise ValueError(f"{path}: corrupt or empty store: {e}") from e
+    except Exception as e:  # unreadable chunks: codec errors, truncated files
+        raise ValueError(f"{path}: corrupt store, reading failed ({type(e).__name__}: {e})") from e
+    _check_frame_shapes(path, data)
+    return {"data": data, "meta": meta, "attrs": attrs, "episode_ends": ends}
+
+
+def _check_frame_shapes(path: str, data: dict) -> None:
+    n = data["points"].shape[1]
+    expected = {
+        "points": (n, 3),
+        "colors": (n, 3),
+        "segment": (n,),
+        "proprio": (2, 8),
+        "action": (2, 8),
+    }
+    for name, shape in expected.items():
+        if data[name].shape[1:] != shape:
+            raise ValueError(
+                f"{path}: data/{name} frames have shape {data[name].shape[1:]}, expected {shape}"
+            )
+    if data["object_pose"].ndim != 3 or data["object_pose"].shape[2] != 7:
+        raise ValueError(
+            f"{path}: data/object_pose frames have shape {data['object_pose'].shape[1:]}, "
+            "expected (n_objects, 7)"
+        )
+
+
+def episode_slices(ends: np.ndarray) -> list[slice]:
+    """(E,) one-past-the-end frame indices -> E slices."""
+    starts = np.concatenate([[0], ends[:-1]])
+    return [slice(int(s), int(e)) for s, e in zip(starts, ends, strict=True)]
+
+
+# ------------------------------------------------------------------------------ labels
+def arm_joint_velocities(joint_vel: np.ndarray, arm_joints: int) -> np.ndarray:
+    """Per-arm arm-joint velocities from the stored joint velocities.
+
+    joint_vel: (T, 2 * J) (arm 0's J joints, then arm 1's; the first
+    ``arm_joints`` of each arm are arm joints, the rest fingers) or (T, 2, J).
+    Returns (T, 2, arm_joints).
+    """
+    v = np.asarray(joint_vel)
+    if v.ndim == 2:
+        if v.shape[1] % 2:
+            raise ValueError(f"joint_vel (T, 2*J) needs an even width, got {v.shape}")
+        v = v.reshape(v.shape[0], 2, -1)
+    if v.ndim != 3 or v.shape[1] != 2 or v.shape[2] < arm_joints:
+        raise ValueError(f"joint_vel must be (T, 2*J) or (T, 2, J) with J >= {arm_joints}")
+    return v[:, :, :arm_joints]
+
+
+def episode_labels(
+    frames: dict[str, np.ndarray],
+    settings: LabelSettings,
+    tracked_object: int,
+    rng: np.random.Generator,
+) -> dict[str, np.ndarray]:
+    """Labels of one episode (T frames).
+
+    Args:
+      frames: the episode's ``REQUIRED_DATA`` arrays, each (T, ...).
+      settings: label settings.
+      tracked_object: index of the object whose points are the queries.
+      rng: generator choosing the query points.
+    Returns:
+      ``keyframes (Kf,)``, ``actions (T, 2, H, 8)``, ``keyposes (T, 2, K, 8)``,
+      ``pointflow (T, K, Nq, 3)``, ``query_points (Nq, 3)`` (world, frame 0).
+    """
+    action, proprio = frames["action"], frames["proprio"]
+    t = action.shape[0]
+    keyframes = labels.keyframe_indices(
+        arm_joint_velocities(frames["joint_vel"], settings.arm_joints),
+        action[:, :, 7],
+        vel_threshold=settings.vel_threshold,
+        cooldown=settings.cooldown,
+        pad_to=settings.pad_to,
+    )
+    next_kf = labels.next_keyframes(keyframes, t, settings.num_keyposes)
+    pose = np.asarray(frames["object_pose"][:, tracked_object], np.float64)  # (T, 7)
+    local = labels.object_points_in_object_frame(
+        frames["points"][0],
+        frames["segment"][0],
+        pose[0],
+        OBJECT_SEGMENT_OFFSET + tracked_object,
+        settings.num_query,
+        rng,
+    )
+    tracks = labels.carry_points(local, pose).astype(np.float32)  # (T, Nq, 3)
+    return {
+        "keyframes": keyframes,
+        "actions": labels.action_chunks(proprio, action, settings.horizon).astype(np.float32),
+        "keyposes": labels.keypose_targets(action, next_kf).astype(np.float32),
+        "pointflow": labels.pointflow_targets(tracks, next_kf),
+        "query_points": tracks[0],
+    }
+
+
+def _episode_bounds(frames: dict, lab: dict) -> tuple[np.ndarray, ...]:
+    """(3,) min and max of every position the policy normalises, (F,) feature bounds."""
+    positions = np.concatenate(
+        [
+            frames["points"].reshape(-1, 3),
+            frames["proprio"][..., :3].reshape(-1, 3),
+            frames["action"][..., :3].reshape(-1, 3),
+            lab["pointflow"].reshape(-1, 3),
+        ]
+    )
+    feats = colors_to_features(frames["colors"]).reshape(-1, 3)
+    return positions.min(0), positions.max(0), feats.min(0), feats.max(0)
+
+
+def compute_labels(store: dict, settings: LabelSettings, path: str = "") -> dict[str, np.ndarray]:
+    """Labels of every episode of a store read by :func:`read_store`, concatenated.
+
+    Query points of episode e are chosen by ``default_rng([store seed, episode
+    seed])``, so they do not depend on the other episodes in the store.
+
+    Returns:
+      ``actions (T, 2, H, 8)``, ``keyposes (T, 2, K, 8)``, ``pointflow (T, K,
+      Nq, 3)``, ``query_points (E, Nq, 3)``, ``keyframes`` (all episodes',
+      episode-local) with ``keyframe_ends (E,)``, and per-episode bounds
+      ``pos_lo, pos_hi (E, 3)``, ``feat_lo, feat_hi (E, F)``.
+    """
+    attrs, data = store["attrs"], store["data"]
+    tracked = int(attrs.get("tracked_object", 0))
+    if not 0 <= tracked < data["object_pose"].shape[1]:
+        raise ValueError(
+            f"{path}: tracked_object={tracked} but the store has "
+            f"{data['object_pose'].shape[1]} objects"
+        )
+    store_seed = int(attrs.get("seed", 0))
+    ends = store["episode_ends"]
+    episode_seeds = store["meta"].get("episode_seed", np.arange(len(ends)))
+    parts: dict[str, list] = {}
+    for e, frames_slice in enumerate(episode_slices(ends)):
+        frames = {name: data[name][frames_slice] for name in REQUIRED_DATA}
+        rng = np.random.default_rng([store_seed, int(episode_seeds[e])])
+        try:
+            lab = episode_labels(frames, settings, tracked, rng)
+        except ValueError as err:
+            raise ValueError(f"{path}: episode {e}: {err}") from err
+        lo, hi, flo, fhi = _episode_bounds(frames, lab)
+        for name, value in (
+            *lab.items(),
+            ("pos_lo", lo),
+            ("pos_hi", hi),
+            ("feat_lo", flo),
+            ("feat_hi", fhi),
+        ):
+            parts.setdefault(name, []).append(value)
+    out = {name: np.concatenate(parts[name]) for name in ("actions", "keyposes", "pointflow")}
+    out["keyframes"] = np.concatenate(parts["keyframes"]).astype(np.int64)
+    out["keyframe_ends"] = np.cumsum([len(k) for k in parts["keyframes"]]).astype(np.int64)
+    for name in ("query_points", "pos_lo", "pos_hi", "feat_lo", "feat_hi"):
+        out[name] = np.stack(parts[name]).astype(np.float32)
+    return out
+
+
+def store_fingerprint(store: dict, settings: LabelSettings) -> str:
+    """sha256 of what the labels depend on: attributes, episodes, shapes, settings."""
+    desc = {
+        "cache_version": CACHE_VERSION,
+        "attrs": store["attrs"],
+        "episode_ends": store["episode_ends"].tolist(),
+        "episode_seed": np.asarray(store["meta"].get("episode_seed", [])).tolist(),
+        "shapes": {name: list(store["data"][name].shape) for name in REQUIRED_DATA},
+        "settings": settings._asdict(),
+    }
+    text = json.dumps(desc, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def cache_path(path: str, settings: LabelSettings) -> str:
+    """Where the labels of ``path`` with ``settings`` are cached (beside the store)."""
+    key = json.dumps(settings._asdict(), sort_keys=True)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:10]
+    return f"{os.path.normpath(path)}.labels-{digest}.npz"
+
+
+def _read_cache(file: str, fingerprint: str) -> dict[str, np.ndarray] | None:
+    """The cached labels, or None if absent, stale or unreadable."""
+    if not os.path.exists(file):
+        return None
+    try:
+        with np.load(file, allow_pickle=False) as z:
+            if str(z["fingerprint"]) != fingerprint:
+                return None
+            return {k: z[k] for k in z.files if k != "fingerprint"}
+    except Exception as e:  # a truncated or foreign file: recompute it
+        warnings.warn(f"{file}: unreadable label cache ({e}); recomputing", stacklevel=3)
+        return None
+
+
+def _write_cache(file: str, fingerprint: str, arrays: dict[str, np.ndarray]) -> None:
+    """Atomic write (temporary file, then rename); a read-only directory only warns."""
+    tmp = f"{file}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, fingerprint=np.asarray(fingerprint), **arrays)
+        os.replace(tmp, file)
+    except OSError as e:
+        warnings.warn(f"{file}: could not write the label cache ({e})", stacklevel=3)
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_labels(path: str, store: dict, settings: LabelSettings) -> dict[str, np.ndarray]:
+    """Cached labels of a store, recomputed (and re-cached) when stale."""
+    fingerprint = store_fingerprint(store, settings)
+    file = cache_path(path, settings)
+    cached = _read_cache(file, fingerprint)
+    if cached is not None:
+        return cached
+    lab = compute_labels(store, settings, path)
+    _write_cache(file, fingerprint, lab)
+    return lab
+
+
+# --------------------------------------------------------------------- split, normaliser
+def split_episodes(num_episodes: int, val_fraction: float, seed: int):
+    """Seeded split of episode indices into (train, val), both sorted.
+
+    ``round(val_fraction * E)`` validation episodes, at least one when
+    ``val_fraction > 0`` and ``E >= 2``; training keeps at least one.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"data.val_fraction={val_fraction} must be in [0, 1)")
+    num_val = int(round(val_fraction * num_episodes))
+    if val_fraction > 0 and num_episodes >= 2:
+        num_val = max(num_val, 1)
+    num_val = min(num_val, num_episodes - 1)
+    order = np.random.default_rng(seed).permutation(num_episodes)
+    return np.sort(order[num_val:]), np.sort(order[:num_val])
+
+
+def fit_normalizer(
+    lab: dict, episodes: np.ndarray, mode: str, attrs: dict, margin: float = 0.02
+) -> normalize.Normalizer:
+    """Normaliser from the cached bounds of ``episodes`` (``mode="data"``) or the crop box.
+
+    ``"data"`` equals ``normalize.fit`` on every point, hand and pointflow
+    position of those episodes; ``"crop"`` uses the env's ``crop_lo``/``crop_hi``
+    (from ``attrs["env_config"]``) for positions. Features always come from data.
+    """
+    feats = np.concatenate([lab["feat_lo"][episodes], lab["feat_hi"][episodes]])
+    if mode == "data":
+        positions = np.concatenate([lab["pos_lo"][episodes], lab["pos_hi"][episodes]])
+        return normalize.fit(positions, feats, margin=margin)
+    if mode == "crop":
+        env_config = attrs.get("env_config") or {}
+        if "crop_lo" not in env_config or "crop_hi" not in env_config:
+            raise ValueError(
+                "data.normalizer='crop' needs crop_lo/crop_hi in the store's env_config"
+            )
+        return normalize.from_bounds(
+            env_config["crop_lo"], env_config["crop_hi"], feats.min(0), feats.max(0)
+        )
+    raise ValueError(f"data.normalizer={mode!r}; valid: {NORMALIZER_MODES}")
+
+
+def colors_to_features(colors: np.ndarray) -> np.ndarray:
+    """uint8 colours (..., 3) -> float32 features in [0, 1]."""
+    return np.asarray(colors, np.float32) / np.float32(255.0)
+
+
+# ---------------------------------------------------------------------------- dataset
+class Dataset(NamedTuple):
+    """A store in memory with its labels, split and normaliser.
+
+    Per-frame arrays have T = all frames; ``train_frames``/``val_frames`` index them.
+    """
+
+    path: str
+    points: np.ndarray  # (T, N, 3) float32
+    colors: np.ndarray  # (T, N, 3) uint8
+    proprio: np.ndarray  # (T, 2, 8)
+    instruction: np.ndarray  # (T,) int32, per frame
+    episode: np.ndarray  # (T,) int32 episode of each frame
+    query_points: np.ndarray  # (E, Nq, 3)
+    actions: np.ndarray  # (T, 2, H, 8)
+    keyposes: np.ndarray  # (T, 2, K, 8)
+    pointflow: np.ndarray  # (T, K, Nq, 3)
+    keyframes: list  # E arrays of episode-local keyframe steps
+    train_episodes: np.ndarray
+    val_episodes: np.ndarray
+    train_frames: np.ndarray  # (T_train,) int64
+    val_frames: np.ndarray  # (T_val,) int64
+    normalizer: normalize.Normalizer
+    num_points: int  # model.num_points (<= N)
+    lang_dim: int
+    crop: tuple | None  # ((3,), (3,)) policy-input crop box, or None
+    attrs: dict
+
+
+def input_crop(data_cfg) -> tuple | None:
+    """The policy-input crop box ``(lo, hi)`` of a data config, None when unset.
+
+    ``data.crop_lo``/``data.crop_hi`` (world units) select the points a sample
+    is drawn from, before subsampling to ``model.num_points``; the same box
+    must be applied at inference (``experiments/policy_adapter.py`` does).
+    """
+    lo, hi = tuple(data_cfg.get("crop_lo", ())), tuple(data_cfg.get("crop_hi", ()))
+    if not lo and not hi:
+        return None
+    if len(lo) != 3 or len(hi) != 3 or any(a >= b for a, b in zip(lo, hi, strict=True)):
+        raise ValueError(
+            f"data.crop_lo={lo} / data.crop_hi={hi} must be 3 numbers each with lo < hi, "
+            "or both empty"
+        )
+    return np.asarray(lo, np.float32), np.asarray(hi, np.float32)
+
+
+def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
+    """Reads a store, its (cached) labels, splits it and fits the normaliser.
+
+    Args:
+      path: the zarr store.
+      model_cfg: ``presets.model_config`` (num_points, num_query, horizon, ...).
+      data_cfg: ``val_fraction, cooldown, pad_to, vel_threshold, arm_joints,
+        normalizer``, optionally ``crop_lo, crop_hi`` (see
+        ``ppi_jax.train.default_config``).
+      seed: split seed.
+    """
+    store = read_store(path)
+    data = store["data"]
+    n = data["points"].shape[1]
+    if int(model_cfg.num_points) > n:
+        raise ValueError(
+            f"{path}: frames have {n} points but model.num_points={model_cfg.num_points}; "
+            "generate demos with more points (--num_points) or lower model.num_points"
+        )
+    if int(model_cfg.feature_dim) != 3:
+        raise ValueError(
+            f"features are the stored colours (3 channels); model.feature_dim="
+            f"{model_cfg.feature_dim}, expected 3"
+        )
+    ends = store["episode_ends"]
+    instructions = np.asarray(store["meta"].get("instruction", np.zeros(len(ends))), np.int64)
+    num_instr = max(len(store["attrs"].get("instructions", [])), int(instructions.max()) + 1)
+    if num_instr > int(model_cfg.lang_dim):
+        raise ValueError(
+            f"{path}: {num_instr} instructions do not fit a one-hot of "
+            f"model.lang_dim={model_cfg.lang_dim}"
+        )
+    lab = load_labels(path, store, label_settings(model_cfg, data_cfg))
+    train_eps, val_eps = split_episodes(len(ends), float(data_cfg.val_fraction), seed)
+    lengths = np.diff(np.concatenate([[0], ends]))
+    episode = np.repeat(np.arange(len(ends), dtype=np.int32), lengths)
+    kf_starts = np.concatenate([[0], lab["keyframe_ends"][:-1]])
+    return Dataset(
+        path=path,
+        points=data["points"].astype(np.float32, copy=False),
+        colors=data["colors"],
+        proprio=data["proprio"].astype(np.float32, copy=False),
+        instruction=instructions[episode].astype(np.int32),
+        episode=episode,
+        query_points=lab["query_points"],
+        actions=lab["actions"],
+        keyposes=lab["keyposes"],
+        pointflow=lab["pointflow"],
+        keyframes=[
+            lab["keyframes"][s:e] for s, e in zip(kf_starts, lab["keyframe_ends"], strict=True)
+        ],
+        train_episodes=train_eps,
+        val_episodes=val_eps,
+        train_frames=np.flatnonzero(np.isin(episode, train_eps)),
+        val_frames=np.flatnonzero(np.isin(episode, val_eps)),
+        normalizer=fit_normalizer(lab, train_eps, data_cfg.normalizer, store["attrs"]),
+        num_points=int(model_cfg.num_points),
+        lang_dim=int(model_cfg.lang_dim),
+        crop=input_crop(data_cfg),
+        attrs=store["attrs"],
+    )
+
+
+# ---------------------------------------------------------------------------- batches
+def num_batches(num_frames: int, batch_size: int) -> int:
+    """Full batches per epoch (the last partial batch is dropped)."""
+    return num_frames // batch_size
+
+
+def subsample_indices(rng: np.random.Generator, valid: np.ndarray, k: int) -> np.ndarray:
+    """(B, k) random indices of the valid points of each row.
+
+    Same rule as ``pointcloud.sample_valid`` (used at inference): with V valid
+    points in a row, a uniformly random k-subset when V >= k; otherwise every
+    valid point once and the other slots drawn uniformly from the valid ones
+    (index 0 everywhere if V == 0).
+
+    Args:
+      valid: (B, N) bool.
+    """
+    b, n = valid.shape
+    if k == n and valid.all():
+        return np.broadcast_to(np.arange(n), (b, n))
+    scores = np.where(valid, rng.random((b, n)), -1.0)
+    idx = np.argpartition(-scores, k - 1, axis=1)[:, :k]
+    short = np.flatnonzero(valid.sum(1) < k)
+    for row in short:  # rare: fewer valid points than wanted
+        choices = np.flatnonzero(valid[row])
+        if choices.size == 0:
+            idx[row] = 0
+            continue
+        slots = ~valid[row, idx[row]]
+        idx[row, slots] = rng.choice(choices, size=int(slots.sum()))
+    return idx
+
+
+def crop_mask(points: np.ndarray, crop: tuple | None) -> np.ndarray:
+    """(..., N, 3) -> (..., N) bool inside the closed box ``crop = (lo, hi)`` (all if None)."""
+    if crop is None:
+        return np.ones(points.shape[:-1], bool)
+    lo, hi = crop
+    return np.all((points >= lo) & (points <= hi), axis=-1)
+
+
+def make_batch(ds: Dataset, frames: np.ndarray, rng: np.random.Generator) -> dict:
+    """Inputs and targets of the samples ``frames`` (B,) as numpy arrays.
+
+    Shapes as in ``policy.expected_shapes`` with B = len(frames).
+    """
+    points = ds.points[frames]
+    idx = subsample_indices(rng, crop_mask(points, ds.crop), ds.num_points)
+    points = np.take_along_axis(points, idx[..., None], axis=1)
+    colors = np.take_along_axis(ds.colors[frames], idx[..., None], axis=1)
+    lang = np.zeros((len(frames), ds.lang_dim), np.float32)
+    lang[np.arange(len(frames)), ds.instruction[frames]] = 1.0
+    return {
+        "points": points,
+        "features": colors_to_features(colors),
+        "proprio": ds.proprio[frames],
+        "query_points": ds.query_points[ds.episode[frames]],
+        "lang": lang,
+        "actions": ds.actions[frames],
+        "keyposes": ds.keyposes[frames],
+        "pointflow": ds.pointflow[frames],
+    }
+
+
+def train_frames_at(ds: Dataset, step: int, batch_size: int, seed: int) -> np.ndarray:
+    """(B,) frames of training step ``step``: epoch-wise seeded shuffles."""
+    per_epoch = num_batches(len(ds.train_frames), batch_size)
+    if per_epoch < 1:
+        raise ValueError(
+            f"{ds.path}: {len(ds.train_frames)} training frames are fewer than one batch of "
+            f"{batch_size}"
+        )
+    epoch, index = divmod(int(step), per_epoch)
+    perm = np.random.default_rng([seed, epoch]).permutation(len(ds.train_frames))
+    return ds.train_frames[perm[index * batch_size : (index + 1) * batch_size]]
+
+
+def train_batch(ds: Dataset, step: int, batch_size: int, seed: int) -> dict:
+    """The training batch of ``step``: a pure function of (seed, step)."""
+    frames = train_frames_at(ds, step, batch_size, seed)
+    rng = np.random.default_rng([seed, int(step), _SUBSAMPLE_STREAM])
+    return make_batch(ds, frames, rng)
+
+
+def val_batches(ds: Dataset, batch_size: int, max_batches: int, seed: int) -> list[dict]:
+    """A fixed list of validation batches (same for every call with the same arguments).
+
+    Frames come from a seeded shuffle of the validation frames, so a capped
+    number of batches still spans the validation episodes.
+    """
+    count = min(int(max_batches), num_batches(len(ds.val_frames), batch_size))
+    perm = np.random.default_rng([seed, _VAL_STREAM]).permutation(len(ds.val_frames))
+    out = []
+    for i in range(count):
+        frames = np.sort(ds.val_frames[perm[i * batch_size : (i + 1) * batch_size]])
+        out.append(make_batch(ds, frames, np.random.default_rng([seed, _VAL_STREAM, i])))
+    return out
+
+
+class Prefetcher:
+    """Assembles items on a host thread, ``size`` ahead of the consumer.
+
+    ``make(i)`` is called for ``i = start, start + 1, ...`` (in order, on the
+    thread) and ``put(item)`` (e.g. ``jax.device_put`` to a sharding) is
+    applied there too, so host work and transfers overlap the device's
+    computation. ``wait_s`` accumulates the time ``next`` blocked: close to
+    zero means the device never waited for data.
+    """
+
+    def __init__(
+        self,
+        make: Callable[[int], Any],
+        start: int,
+        stop: int | None = None,
+        size: int = 2,
+        put: Callable[[Any], Any] | None = None,
+    ):
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, int(size)))
+        self._stop = threading.Event()
+        self.wait_s = 0.0
+        self.count = 0
+
+        def work():
+            i = start
+            try:
+                while not self._stop.is_set() and (stop is None or i < stop):
+                    item = make(i)
+                    if put is not None:
+                        item = put(item)
+                    while not self._stop.is_set():
+                        try:
+                            self._queue.put((i, item, None), timeout=0.1)
+                            break
+                        except queue.Full:
+                            continue
+                    i += 1
+                self._queue.put((i, None, StopIteration()))
+            except Exception as e:  # hand the failure to the consumer
+                self._queue.put((i, None, e))
+
+        self._thread = threading.Thread(target=work, daemon=True, name="ppi-prefetch")
+        self._thread.start()
+
+    def __iter__(self) -> Iterator:
+        return self
+
+    def __next__(self):
+        t0 = time.perf_counter()
+        _, item, error = self._queue.get()
+        self.wait_s += time.perf_counter() - t0
+        if error is not None:
+            self._stop.set()
+            if isinstance(error, StopIteration):
+                raise StopIteration
+            raise error
+        self.count += 1
+        return item
+
+    def close(self) -> None:
+        """Stops the thread (items not yet consumed are dropped)."""
+        self._stop.set()
+        while self._thread.is_alive():
+            try:
+                self._queue.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        self._thread.join()
+
+
+# ------------------------------------------------------------------- synthetic stores
+def write_synthetic_store(
+    path: str,
+    num_episodes: int = 4,
+    episode_len: int = 20,
+    num_points: int = 64,
+    seed: int = 0,
+    num_instructions: int = 2,
+    arm_joints: int = 7,
+) -> None:
+    """Writes a small store in the demonstration layout (tests and benchmarks).
+
+    Each episode: a ball (object 0, segment 3) at a random spot is carried up
+    by the left hand along a straight line while rotating about z; the right
+    hand holds still. The left gripper closes at a third of the episode.
+    Joint velocities are the hands' finite differences spread over the arm
+    joints (zero for the still arm), so keyframes and pointflow are
+    well-defined. Everything is a function of ``seed``.
+    """
+    rng = np.random.default_rng(seed)
+    t, n = episode_len, num_points
+    cols: dict[str, list] = {k: [] for k in (*REQUIRED_DATA, "joint_pos")}
+    for _ in range(num_episodes):
+        start = np.array([0.45, 0.0, 0.80]) + rng.uniform(-0.08, 0.08, 3) * [1, 1, 0]
+        s = np.linspace(0.0, 1.0, t)[:, None]
+        ball = start + s * np.array([0.0, 0.0, 0.25])  # (T, 3)
+        yaw = 0.6 * s[:, 0]
+        quat = np.stack([0 * yaw, 0 * yaw, np.sin(yaw / 2), np.cos(yaw / 2)], -1)
+        pose = np.concatenate([ball, quat], -1)[:, None]  # (T, 1, 7)
+        left = np.concatenate(
+            [ball + [0.0, 0.1, 0.0], quat, (np.arange(t) < t // 3)[:, None].astype(float)], -1
+        )
+        right = np.tile(np.array([0.45, -0.3, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0]), (t, 1))
+        proprio = np.stack([left, right], 1)  # (T, 2, 8)
+        action = np.concatenate([proprio[1:], proprio[-1:]])
+        # Points: a third on the ball surface, the rest on the table, re-sampled per frame.
+        m = n // 3
+        dirs = rng.normal(size=(t, m, 3))
+        dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+        on_ball = ball[:, None] + 0.05 * dirs
+        table = np.concatenate(
+            [rng.uniform([0.2, -0.5], [0.8, 0.5], (t, n - m, 2)), np.full((t, n - m, 1), 0.75)],
+            -1,
+        )
+        segment = np.concatenate([np.full((t, m), 3), np.zeros((t, n - m))], 1)
+        colors = np.where(segment[..., None] == 3, [220, 40, 30], [120, 110, 100])
+        speed = np.linalg.norm(np.diff(left[:, :3], axis=0, prepend=left[:1, :3]), axis=-1)
+        vel = np.zeros((t, 2, arm_joints + 2))
+        vel[:, 0, :arm_joints] = 20.0 * speed[:, None]
+        for name, value in (
+            ("points", np.concatenate([on_ball, table], 1)),
+            ("colors", colors),
+            ("segment", segment),
+            ("proprio", proprio),
+            ("action", action),
+            ("joint_vel", vel.reshape(t, -1)),
+            ("joint_pos", np.zeros((t, 2 * (arm_joints + 2)))),
+            ("object_pose", pose),
+        ):
+            cols[name].append(value)
+    dtypes = {"colors": np.uint8, "segment": np.int16}
+    root = zarr.open_group(path, mode="w")
+    data = root.create_group("data")
+    for name, values in cols.items():
+        data.create_array(name, data=np.concatenate(values).astype(dtypes.get(name, np.float32)))
+    meta = root.create_group("meta")
+    ends = np.arange(1, num_episodes + 1, dtype=np.int64) * t
+    meta.create_array("episode_ends", data=ends)
+    meta.create_array("episode_seed", data=np.arange(num_episodes, dtype=np.int64))
+    meta.create_array(
+        "instruction", data=(np.arange(num_episodes) % num_instructions).astype(np.int32)
+    )
+    root.update_attributes(
+        {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "task": "synthetic_lift",
+            "instructions": [f"instruction {i}" for i in range(num_instructions)],
+            "env_config": {"crop_lo": [0.1, -0.6, 0.7], "crop_hi": [0.9, 0.6, 1.5]},
+            "seed": int(seed),
+            "tracked_object": 0,
+            "n_objects": 1,
+            "num_episodes": int(num_episodes),
+        }
+    )

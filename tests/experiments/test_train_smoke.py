@@ -1,0 +1,165 @@
+"""End to end on a tiny config: demos -> train -> crash -> resume -> load_policy -> rollout.
+
+The env is the pure-JAX toy env of tests/envs_mjx/test_rollout.py (same protocol
+as the MJX tasks, no physics compile), so the whole pipeline of
+``experiments.train.run`` runs in well under a minute.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "envs_mjx"))
+from test_rollout import make_toy_env  # noqa: E402
+
+from experiments import policy_adapter  # noqa: E402
+from experiments import train as train_main  # noqa: E402
+from experiments.configs import ppi  # noqa: E402
+from ppi_jax import train  # noqa: E402
+
+NUM_POINTS = 48
+
+
+class Crash(RuntimeError):
+    pass
+
+
+def smoke_config(tmp_path):
+    c = ppi.get_config("lift_ball,cpu")
+    m = c.model
+    m.width = 24
+    m.num_heads = 2
+    m.ffn_hidden = 24
+    m.state_hidden = 16
+    m.num_points = 32
+    m.num_query = 8
+    m.horizon = 6
+    m.sa_levels = [dict(num_centroids=8, radius=0.1, nsample=8, mlp=(16, 24))]
+    m.diffusion.num_train_steps = 50
+    m.diffusion.num_inference_steps = 3
+    c.data.path = str(tmp_path / "toy.zarr")
+    c.data.crop_lo, c.data.crop_hi = (), ()  # the lift_ball crop box means nothing here
+    c.demos.update(num_episodes=6, batch=4, settle_steps=2, num_points=NUM_POINTS)
+    c.train.update(
+        batch_size=4, num_steps=8, warmup_steps=1, log_every=2, checkpoint_every=4,
+        val_batches=1, progress=False,
+    )  # fmt: skip
+    c.eval.update(num_episodes=3, max_steps=12, replan_every=4)
+    return c
+
+
+def test_demos_train_crash_resume_load_and_evaluate(tmp_path):
+    env = make_toy_env(num_points=NUM_POINTS, max_episode_steps=12)
+    config = smoke_config(tmp_path)
+    workdir = str(tmp_path / "run")
+    logs = []
+
+    # 1. demos, then a training run that dies after its step-4 checkpoint.
+    train_main.ensure_demos(config, env=env, log=logs.append)
+    assert train_main.committed_episodes(config.data.path) == 6
+
+    def crash(step, record):
+        if step == 6:
+            raise Crash("simulated crash")
+
+    with pytest.raises(Crash):
+        train.train_and_evaluate(config, workdir, callback=crash)
+
+    # 2. The same command resumes from step 4, finishes and evaluates closed loop.
+    out = train_main.run(config, workdir, env=env, log=logs.append)
+    assert out["train"]["start_step"] == 4 and out["train"]["step"] == 8
+    steps = [(r["step"], r["split"]) for r in train.read_metrics(workdir)]
+    assert steps == [(2, "train"), (4, "train"), (4, "val"), (6, "train"), (8, "train"),
+                     (8, "val")]  # fmt: skip
+    report = out["eval"]
+    assert report["num_episodes"] == 3 and 0.0 <= report["success_rate"] <= 1.0
+    lo, hi = report["success_ci95"]
+    assert lo <= report["success_rate"] <= hi
+    with open(os.path.join(workdir, "eval.json")) as f:
+        assert json.load(f) == report
+    assert any("success" in line for line in logs)
+
+
+def test_adapter_builds_training_shaped_observations():
+    import jax
+
+    from ppi_jax import policy as policy_lib
+    from ppi_jax import presets
+
+    env = make_toy_env(num_points=NUM_POINTS)
+    state = env.reset(jax.random.PRNGKey(0))
+    cfg = presets.model_config("cpu")
+    cfg.num_points, cfg.num_query = 32, 8
+    segment = np.asarray(state.obs["segment"])
+    points = np.asarray(state.obs["points"])
+    q = policy_adapter.query_points(state.obs["points"], state.obs["segment"], 3, 8,
+                                    jax.random.PRNGKey(1))  # fmt: skip
+    object_points = points[segment == 3]
+    for p in np.asarray(q):  # every query point is a point of the tracked object
+        assert np.min(np.linalg.norm(object_points - p, axis=-1)) < 1e-7
+    assert len({tuple(p) for p in np.asarray(q).round(6)}) == 8  # distinct (12 available)
+    obs = policy_adapter.observation(state, q, cfg, jax.random.PRNGKey(2))
+    assert policy_lib.check_batch(cfg, obs, with_targets=False) == 1
+    lang = np.zeros(cfg.lang_dim)
+    lang[int(state.info["instruction"])] = 1
+    np.testing.assert_array_equal(obs["lang"][0], lang)
+    feats = np.asarray(obs["features"][0])
+    np.testing.assert_allclose(feats * 255, np.round(feats * 255), atol=1e-4)  # 8-bit colours
+    # With a crop box every observed point lies inside it.
+    lo, hi = points.min(0), np.median(points, 0)
+    cropped = policy_adapter.observation(state, q, cfg, jax.random.PRNGKey(3), crop=(lo, hi))
+    assert np.all((cropped["points"][0] >= lo) & (cropped["points"][0] <= hi))
+    chunk = np.arange(2 * 6 * 8, dtype=np.float32).reshape(1, 2, 6, 8)
+    actions = np.asarray(policy_adapter.chunk_to_env_actions(chunk))
+    assert actions.shape == (5, 2, 8)
+    np.testing.assert_array_equal(actions[0], chunk[0, :, 1])  # index 0 (current pose) dropped
+
+
+def test_config_argument_and_overrides_are_checked():
+    assert ppi.parse_arg(None) == ("lift_ball", "cpu", "ppi")
+    assert ppi.parse_arg("continuous,push_box") == ("push_box", "paper", "continuous")
+    with pytest.raises(ValueError, match="unknown part 'gpu'"):
+        ppi.get_config("lift_ball,gpu")
+    with pytest.raises(ValueError, match="two presets"):
+        ppi.get_config("cpu,paper")
+    c = ppi.get_config("lift_ball,cpu")
+    train_main.validate(c)
+    c.eval.replan_every = c.model.horizon
+    with pytest.raises(ValueError, match="replan_every=16 must be < model.horizon=16"):
+        train_main.validate(c)
+    c = ppi.get_config("lift_ball,cpu")
+    c.unlock()
+    c.evaluation = {}
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['evaluation'\]"):
+        train_main.validate(c)
+    c = ppi.get_config("lift_ball,cpu")
+    c.demos.num_points = 100
+    with pytest.raises(ValueError, match="demos.num_points=100 < model.num_points=256"):
+        train_main.validate(c)
+
+
+@pytest.mark.parametrize(
+    "flag, message",
+    [
+        ("--config.train.batch_sise=8", "batch_sise"),
+        ("--config.train.batch_size=0", "train.batch_size=0 must be >= 1"),
+    ],
+)
+def test_command_line_rejects_bad_configs_before_any_work(tmp_path, flag, message):
+    import subprocess
+
+    workdir = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.train", flag, f"--workdir={workdir}",
+         f"--config.data.path={tmp_path / 'never.zarr'}"],
+        capture_output=True, text=True, timeout=120, cwd=tmp_path,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )  # fmt: skip
+    assert proc.returncode != 0
+    assert message in proc.stderr
+    assert not workdir.exists() and not (tmp_path / "never.zarr").exists()
