@@ -53,10 +53,13 @@ def parse_batches(text: str) -> dict[str, int]:
     return out
 
 
-def bench_config(preset: str, batch_size: int, dtype: str, attention: str, num_steps: int):
+def bench_config(
+    preset: str, batch_size: int, dtype: str, attention: str, num_steps: int, remat: bool = False
+):
     """The training config of ``lift_ball,<preset>`` with benchmark settings."""
     config = ppi_configs.get_config(f"lift_ball,{preset}")
     config.model.dtype = dtype
+    config.model.remat = remat
     config.model.attention_implementation = attention
     config.train.batch_size = batch_size
     config.train.num_steps = max(num_steps, 2)
@@ -77,7 +80,9 @@ def timed_blocks(run_block, repeats: int) -> float:
 
 def bench_preset(preset: str, batch_size: int, args, workdir: str) -> list[dict]:
     """Both pipeline settings for one preset; returns two table rows."""
-    config = bench_config(preset, batch_size, args.dtype, args.attention, args.steps)
+    config = bench_config(
+        preset, batch_size, args.dtype, args.attention, args.steps, remat=args.remat
+    )
     m = config.model
     store = os.path.join(workdir, f"{preset}.zarr")
     data.write_synthetic_store(
@@ -143,6 +148,7 @@ def bench_preset(preset: str, batch_size: int, args, workdir: str) -> list[dict]
                 "num_points": int(m.num_points),
                 "dtype": m.dtype,
                 "attention": m.attention_implementation or "xla",
+                "remat": bool(m.remat),
             }
         )
     return rows
@@ -188,6 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--episode_len", type=int, default=40, help="frames per episode")
     parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     parser.add_argument("--attention", default="", choices=("", "xla", "cudnn"))
+    parser.add_argument("--remat", action="store_true", help="rematerialise layer activations")
     parser.add_argument("--out", default="", help="write the rows and environment as JSON")
     return parser
 

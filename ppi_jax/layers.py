@@ -116,6 +116,37 @@ class FeedForward(nn.Module):
         return nn.LayerNorm(dtype=self.dtype, name="norm")(x + h)
 
 
+def attention_kernel(requested: str | None, q: jax.Array, k: jax.Array) -> str | None:
+    """The ``implementation`` for ``jax.nn.dot_product_attention`` of one call.
+
+    ``"cudnn"`` is kept only where the fused kernel accepts the shapes (in
+    training too): 16-bit inputs, head dim a multiple of 8 and at most 128,
+    and even query and key lengths of at least 2. Otherwise XLA's path
+    (``None``) runs: e.g. the language cross-attention (one key) or the CPU
+    demo model's head dim of 12 (``experiments/configs/ppi.py``). Seen on an
+    H200 with jax 0.11.2: the backward pass rejects ``Q 8, KV 1`` and the
+    forward pass rejects head dim 12.
+
+    Args:
+      requested: the configured implementation (None, "xla" or "cudnn").
+      q: (B, Lq, H, Dh) queries; k: (B, Lk, H, Dh) keys.
+    """
+    if requested == "xla":
+        return "xla"
+    if requested != "cudnn":
+        return None
+    lq, dh, lk = q.shape[1], q.shape[3], k.shape[1]
+    ok = (
+        q.dtype in (jnp.bfloat16, jnp.float16)
+        and dh % 8 == 0
+        and dh <= 128
+        and min(lq, lk) >= 2
+        and lq % 2 == 0
+        and lk % 2 == 0
+    )
+    return "cudnn" if ok else None
+
+
 class RelativeAttention(nn.Module):
     """Multi-head attention with rotary 3D positions and a post-LN residual.
 
@@ -125,9 +156,9 @@ class RelativeAttention(nn.Module):
     is applied (the language-token cross-attention).
 
     Attention runs through ``jax.nn.dot_product_attention`` with
-    ``implementation=attention_implementation``; in jax 0.10 ``None`` means the
-    XLA path on every backend, ``"cudnn"`` asks for the fused cuDNN kernel
-    (GPU, float16/bfloat16, head dim a multiple of 8).
+    ``implementation=attention_kernel(attention_implementation, q, k)``; in jax
+    0.10 ``None`` means the XLA path on every backend, ``"cudnn"`` asks for the
+    fused cuDNN kernel wherever it accepts the shapes (see `attention_kernel`).
     """
 
     width: int
@@ -230,7 +261,7 @@ class RelativeAttention(nn.Module):
         """
         q, k, v, mask = self._heads(query, context, query_pos, context_pos, cond, context_mask)
         attended = jax.nn.dot_product_attention(
-            q, k, v, mask=mask, implementation=self.attention_implementation
+            q, k, v, mask=mask, implementation=attention_kernel(self.attention_implementation, q, k)
         )
         attended = einops.rearrange(attended, "b l h d -> b l (h d)")
         return self.norm(query + self.out_proj(attended))

@@ -136,6 +136,7 @@ def farthest_point_sample(
     *,
     key: jax.Array | None = None,
     valid: jnp.ndarray | None = None,
+    unroll: int = 8,
 ) -> jnp.ndarray:
     """Farthest point sampling.
 
@@ -157,6 +158,10 @@ def farthest_point_sample(
       num_samples: number of points to pick (static).
       key: optional PRNG key for a random start.
       valid: optional (B, N) bool.
+      unroll: loop iterations per trip of the compiled loop (same result for
+        any value). On a GPU each trip pays a loop-condition round trip, so
+        unrolling cuts the overhead of the 3072-step loop of the paper preset
+        (``experiments/bench_fps.py`` measures it).
     Returns:
       (B, num_samples) int32 indices into axis 1 of ``xyz``.
     """
@@ -196,7 +201,14 @@ def farthest_point_sample(
         return indices.at[:, i].set(nxt), min_dist, nxt
 
     indices = jnp.zeros((batch, num_samples), jnp.int32).at[:, 0].set(start)
-    indices, _, _ = lax.fori_loop(1, num_samples, body, (indices, min_dist, start))
+    _check_positive_int("unroll", unroll)
+    indices, _, _ = lax.fori_loop(
+        1,
+        num_samples,
+        body,
+        (indices, min_dist, start),
+        unroll=min(unroll, max(num_samples - 1, 1)),
+    )
     return indices
 
 

@@ -366,3 +366,18 @@ def test_attention_block_cross_attention_and_bfloat16():
 def test_attention_stack_bad_depth_raises():
     with pytest.raises(ValueError, match="num_layers"):
         _abstract_init(layers.AttentionStack(0, D, H, 16), jnp.zeros((B, LQ, D)), None, None)
+
+
+def test_attention_kernel_keeps_cudnn_only_where_it_applies():
+    bf = jnp.zeros((2, 64, 9, 32), jnp.bfloat16)
+    assert layers.attention_kernel("cudnn", bf, bf) == "cudnn"
+    assert layers.attention_kernel(None, bf, bf) is None
+    assert layers.attention_kernel("xla", bf, bf) == "xla"
+    one_key = jnp.zeros((2, 1, 9, 32), jnp.bfloat16)
+    assert layers.attention_kernel("cudnn", bf, one_key) is None  # language cross-attention
+    odd = jnp.zeros((2, 63, 9, 32), jnp.bfloat16)
+    assert layers.attention_kernel("cudnn", odd, bf) is None
+    head12 = jnp.zeros((2, 64, 4, 12), jnp.bfloat16)
+    assert layers.attention_kernel("cudnn", head12, head12) is None
+    f32 = jnp.zeros((2, 64, 9, 32), jnp.float32)
+    assert layers.attention_kernel("cudnn", f32, f32) is None

@@ -294,3 +294,12 @@ def test_knn_matches_argsort():
 def test_bad_inputs_raise_value_error(call):
     with pytest.raises(ValueError, match="expected"):
         call()
+
+
+def test_fps_unroll_does_not_change_the_indices():
+    xyz = jax.random.normal(jax.random.PRNGKey(3), (2, 40, 3))
+    valid = jnp.arange(40)[None, :] < jnp.array([[40], [25]])
+    ref = pc.farthest_point_sample(xyz, 13, valid=valid, unroll=1)
+    for unroll in (2, 5, 8, 64):
+        out = pc.farthest_point_sample(xyz, 13, valid=valid, unroll=unroll)
+        np.testing.assert_array_equal(out, ref)
