@@ -17,8 +17,9 @@ the optimizer's state structure.
 
 Saves are atomic (Orbax writes a temporary directory and renames it when the
 save has committed; an interrupted save leaves only a temporary directory,
-which is removed on the next start). The manager keeps the latest step and the
-step with the lowest ``val_loss``. Restoring always goes against an abstract
+which is removed on the next start). The manager keeps the latest step, the
+step with the lowest ``val_loss`` and, when the trainer evaluates closed-loop
+success, the step with the highest ``success_rate``. Restoring always goes against an abstract
 state (``jax.eval_shape``), so arrays come back with the right shapes, dtypes
 and shardings without building a throwaway state first.
 """
@@ -32,6 +33,7 @@ import orbax.checkpoint as ocp
 
 CHECKPOINT_DIR = "checkpoints"
 BEST_METRIC = "val_loss"
+SUCCESS_METRIC = "success_rate"  # closed-loop success, when the trainer evaluates it
 
 
 def checkpoint_dir(workdir: str) -> str:
@@ -41,12 +43,19 @@ def checkpoint_dir(workdir: str) -> str:
 def make_manager(
     workdir: str, *, read_only: bool = False, async_save: bool = True
 ) -> ocp.CheckpointManager:
-    """A manager keeping the latest checkpoint and the best by ``val_loss`` (lowest)."""
+    """A manager keeping the latest checkpoint, the best by ``val_loss`` (lowest)
+    and the best by ``success_rate`` (highest; only among evaluated checkpoints)."""
     keep = ocp.checkpoint_managers.AnyPreservationPolicy(
         [
             ocp.checkpoint_managers.LatestN(1),
             ocp.checkpoint_managers.BestN(
                 get_metric_fn=lambda m: -float(m[BEST_METRIC]),
+                n=1,
+                keep_checkpoints_without_metrics=False,
+            ),
+            ocp.checkpoint_managers.BestN(
+                # Unevaluated checkpoints rank last; among equal rates the later one wins.
+                get_metric_fn=lambda m: float(m.get(SUCCESS_METRIC, -1.0)),
                 n=1,
                 keep_checkpoints_without_metrics=False,
             ),
@@ -76,18 +85,20 @@ def save(
     ema_params: Any,
     progress: dict,
 ) -> bool:
-    """Saves one step; ``progress`` must hold a finite ``val_loss`` (ranks the best)."""
+    """Saves one step; ``progress`` must hold a finite ``val_loss`` (ranks the best)
+    and may hold ``success_rate`` (ranks the best by success)."""
     if BEST_METRIC not in progress:
         raise ValueError(f"progress needs {BEST_METRIC!r} to rank checkpoints; got {progress}")
+    metrics = {BEST_METRIC: float(progress[BEST_METRIC])}
+    if progress.get(SUCCESS_METRIC) is not None:
+        metrics[SUCCESS_METRIC] = float(progress[SUCCESS_METRIC])
     args = ocp.args.Composite(
         params=ocp.args.StandardSave(params),
         ema_params=ocp.args.StandardSave(ema_params),
         opt_state=ocp.args.StandardSave(opt_state),
         progress=ocp.args.JsonSave({"step": int(step), **progress}),
     )
-    return manager.save(
-        int(step), args=args, metrics={BEST_METRIC: float(progress[BEST_METRIC])}, force=True
-    )
+    return manager.save(int(step), args=args, metrics=metrics, force=True)
 
 
 def restore_training(
@@ -119,21 +130,47 @@ def restore_training(
     return state, progress
 
 
+def read_progress(manager: ocp.CheckpointManager, step: int) -> dict:
+    """The ``progress`` item of a saved step (``step``, ``val_loss``, maybe ``success_rate``)."""
+    out = manager.restore(int(step), args=ocp.args.Composite(progress=ocp.args.JsonRestore()))
+    return dict(out["progress"])
+
+
+def best_success_step(manager: ocp.CheckpointManager) -> int:
+    """The saved step with the highest ``success_rate`` (the later one on ties)."""
+    rated = {}
+    for step in manager.all_steps():
+        rate = read_progress(manager, step).get(SUCCESS_METRIC)
+        if rate is not None:
+            rated[step] = float(rate)
+    if not rated:
+        raise ValueError(
+            f"{manager.directory}: no checkpoint has a {SUCCESS_METRIC} (train with "
+            "train.eval_every > 0 and an evaluate function)"
+        )
+    return max(rated, key=lambda s: (rated[s], s))
+
+
 def resolve_step(manager: ocp.CheckpointManager, which: str | int = "best") -> int:
-    """``"best"`` (lowest val_loss), ``"latest"`` or an explicit step -> a saved step."""
+    """A saved step: ``"best"`` (lowest val_loss), ``"best_success"`` (highest
+    closed-loop success), ``"latest"`` or an explicit step."""
     steps = manager.all_steps()
     if not steps:
         raise FileNotFoundError(f"{manager.directory}: no checkpoints")
     if which == "best":
         best = manager.best_step()
         return manager.latest_step() if best is None else best
+    if which == "best_success":
+        return best_success_step(manager)
     if which == "latest":
         return manager.latest_step()
     if isinstance(which, int) and not isinstance(which, bool):
         if which not in steps:
             raise ValueError(f"{manager.directory}: no checkpoint at step {which}; have {steps}")
         return which
-    raise ValueError(f"which={which!r}; valid: 'best', 'latest' or a step in {steps}")
+    raise ValueError(
+        f"which={which!r}; valid: 'best', 'best_success', 'latest' or a step in {steps}"
+    )
 
 
 def restore_params(

@@ -338,7 +338,8 @@ def load_policy(workdir: str, which: str | int = "best", ema: bool = True):
 
     Args:
       workdir: a directory written by ``ppi_jax.train.train_and_evaluate``.
-      which: ``"best"`` (lowest validation loss), ``"latest"`` or a step.
+      which: ``"best"`` (lowest validation loss), ``"best_success"`` (highest
+        closed-loop success, when the trainer evaluated it), ``"latest"`` or a step.
       ema: the EMA weights (what is deployed) or the raw ones.
     Returns:
       (policy, params): ``policy.sample(params, obs, key)`` is ready to call.

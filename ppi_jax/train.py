@@ -47,7 +47,12 @@ from ppi_jax import policy as policy_lib
 
 TRAIN_SECTIONS = ("seed", "model", "data", "train")
 # Config fields that may change between a run and its resumption.
-RESUME_MAY_CHANGE = ("train.progress", "train.log_every", "train.async_checkpoint")
+RESUME_MAY_CHANGE = (
+    "train.progress",
+    "train.log_every",
+    "train.async_checkpoint",
+    "train.eval_every",
+)
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -86,6 +91,9 @@ def default_config() -> ml_collections.ConfigDict:
             ema_max=0.9999,
             log_every=100,
             checkpoint_every=2000,  # also the validation interval
+            # Closed-loop success every this many steps (a multiple of
+            # checkpoint_every; 0: never) through the caller's ``evaluate``.
+            eval_every=0,
             val_batches=16,  # cap on validation batches per evaluation
             progress=True,  # tqdm bar
             async_checkpoint=True,
@@ -165,8 +173,13 @@ def validate_config(config, num_devices: int | None = None) -> None:
         raise ValueError(f"config.data.normalizer={d.normalizer!r}; valid {data.NORMALIZER_MODES}")
     for name in ("batch_size", "num_steps", "log_every", "checkpoint_every"):
         _number(t[name], f"train.{name}", integer=True, lo=1)
-    for name in ("warmup_steps", "val_batches"):
+    for name in ("warmup_steps", "val_batches", "eval_every"):
         _number(t[name], f"train.{name}", integer=True, lo=0)
+    if t.eval_every % t.checkpoint_every:
+        raise ValueError(
+            f"config.train.eval_every={t.eval_every} must be a multiple of "
+            f"checkpoint_every={t.checkpoint_every} (success is stored with the checkpoint)"
+        )
     if t.warmup_steps >= t.num_steps:
         raise ValueError(
             f"config.train.warmup_steps={t.warmup_steps} must be < num_steps={t.num_steps}"
@@ -421,6 +434,7 @@ def train_and_evaluate(
     workdir: str,
     *,
     callback: Callable[[int, dict], None] | None = None,
+    evaluate: Callable[[policy_lib.Policy, Any, int], dict] | None = None,
 ) -> dict:
     """Trains (or resumes) a PPI policy; validation loss on held-out episodes.
 
@@ -429,8 +443,15 @@ def train_and_evaluate(
       workdir: run directory (created); an existing run with the same config resumes.
       callback: called as ``callback(step, record)`` after every log and
         validation record (e.g. for notebooks; tests use it to crash on purpose).
+      evaluate: ``evaluate(policy, ema_params, step) -> dict`` with a
+        ``success_rate`` in [0, 1], called at every ``train.eval_every``-th step
+        and the last (e.g. closed-loop rollouts, ``experiments/train.py``); the
+        record goes to ``metrics.jsonl`` as split ``eval`` and the success rate
+        ranks the ``best_success`` checkpoint. This library never imports a
+        simulator: the caller supplies the function.
     Returns:
       Summary dict: ``step``, ``train_loss``, ``val_loss``, ``best_step``,
+      ``success_rate`` (the last evaluation's, or None), ``best_success_step``,
       ``samples_per_s`` (of the last log interval), ``data_wait_fraction`` (share
       of wall time spent waiting for input), ``num_devices``, ``wall_s``.
     """
@@ -540,6 +561,20 @@ def train_and_evaluate(
                         callback(step, record)
                 # Without validation episodes, rank checkpoints by the training loss.
                 progress["val_loss"] = progress.get("val_loss", last_train["loss"])
+                every = int(t.eval_every)
+                if evaluate is not None and every and (step % every == 0 or is_last):
+                    result = dict(evaluate(fns.policy, state.ema_params, step))
+                    rate = result.get(checkpoint.SUCCESS_METRIC)
+                    if rate is None or not 0.0 <= float(rate) <= 1.0:
+                        raise ValueError(
+                            f"evaluate() must return a {checkpoint.SUCCESS_METRIC} in [0, 1]; "
+                            f"got {result}"
+                        )
+                    progress[checkpoint.SUCCESS_METRIC] = float(rate)
+                    record = {"step": step, "split": "eval", **result}
+                    _append_jsonl(metrics_path, record)
+                    if callback is not None:
+                        callback(step, record)
                 checkpoint.save(
                     manager, step, state.params, state.opt_state, state.ema_params, progress
                 )
@@ -553,12 +588,16 @@ def train_and_evaluate(
         manager.wait_until_finished()
     final_step = int(state.step)
     best = manager.best_step()
+    last_eval = _last_record(metrics_path, "eval")
+    best_success = checkpoint.best_success_step(manager) if last_eval is not None else None
     manager.close()
     summary.update(
         step=final_step,
         train_loss=last_train.get("loss"),
         val_loss=_last_val_loss(metrics_path),
         best_step=best,
+        success_rate=None if last_eval is None else last_eval[checkpoint.SUCCESS_METRIC],
+        best_success_step=best_success,
         samples_per_s=last_train.get("samples_per_s"),
         data_wait_fraction=last_train.get("data_wait_fraction"),
         wall_s=time.perf_counter() - start_time,

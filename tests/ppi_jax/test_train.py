@@ -379,5 +379,59 @@ def test_load_policy_round_trip(tmp_path):
         policy_lib.load_policy(str(tmp_path / "elsewhere"))
 
 
+def test_checkpoints_keep_the_best_by_success_too(tmp_path):
+    """Latest, lowest val_loss and highest success_rate survive; best_success loads."""
+    cfg = tiny_config("x.zarr").model
+    nrm = data.normalize.from_bounds([0, -1, 0.5], [1, 1, 1.5], [0, 0, 0], [1, 1, 1])
+    pol = policy_lib.make_policy(cfg, nrm)
+    abstract = jax.eval_shape(pol.init, jax.random.PRNGKey(3), zeros_batch(cfg, 1, False))
+    workdir = str(tmp_path / "run")
+    policy_lib.save_policy_spec(workdir, cfg, nrm)
+    manager = checkpoint.make_manager(workdir, async_save=False)
+    progress = {4: (3.0, 0.5), 8: (2.5, 0.9), 12: (2.0, 0.3), 16: (4.0, None)}
+    for step, (val, rate) in progress.items():
+        params = jax.tree.map(lambda s, v=step: jnp.full(s.shape, v, s.dtype), abstract)
+        opt_state = {"count": jnp.int32(step)}
+        checkpoint.save(
+            manager, step, params, opt_state, params, {"val_loss": val, "success_rate": rate}
+        )
+    manager.close()
+    kept = sorted(int(d) for d in os.listdir(checkpoint.checkpoint_dir(workdir)) if d.isdigit())
+    assert kept == [8, 12, 16]
+    manager = checkpoint.make_manager(workdir, read_only=True)
+    assert checkpoint.resolve_step(manager, "best_success") == 8
+    assert checkpoint.resolve_step(manager, "best") == 12
+    manager.close()
+    _, params = policy_lib.load_policy(workdir, which="best_success")
+    assert all(np.all(np.asarray(x) == 8) for x in jax.tree.leaves(params))
+
+
+def test_trainer_evaluates_success_and_ranks_by_it(tmp_path):
+    store = str(tmp_path / "store.zarr")
+    data.write_synthetic_store(store, num_episodes=4, episode_len=12, num_points=48, seed=2)
+    config = tiny_config(store)
+    config.train.update(num_steps=8, eval_every=4, val_batches=1)
+    rates = {4: 0.75, 8: 0.25}
+    seen = []
+
+    def evaluate(policy, params, step):
+        assert isinstance(policy, policy_lib.Policy)
+        seen.append((step, jax.tree.structure(params)))
+        return {"success_rate": rates[step], "episodes": 3}
+
+    summary = train.train_and_evaluate(config, str(tmp_path / "run"), evaluate=evaluate)
+    assert [step for step, _ in seen] == [4, 8]
+    assert summary["success_rate"] == 0.25 and summary["best_success_step"] == 4
+    evals = [r for r in train.read_metrics(str(tmp_path / "run")) if r["split"] == "eval"]
+    assert [(r["step"], r["success_rate"], r["episodes"]) for r in evals] == [
+        (4, 0.75, 3),
+        (8, 0.25, 3),
+    ]
+    bad = tiny_config(store)
+    bad.train.eval_every = 6  # not a multiple of checkpoint_every = 4
+    with pytest.raises(ValueError, match="eval_every=6 must be a multiple"):
+        train.validate_config(bad)
+
+
 if __name__ == "__main__":
     worker(sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5] == "1")
