@@ -23,6 +23,13 @@ lifts a ball and drops it again counts as a success with ``final_success``
 False. Keeping every episode stepping keeps all shapes static and costs nothing
 extra under ``vmap`` (a frozen episode would be computed and discarded anyway).
 
+Logging for evaluation: ``step_log(state, action, next_state) -> pytree`` (any
+pure function) is recorded at every env step, and ``carry_log=True`` records
+the policy's carry after each policy call with the step it was made at; both
+are outputs only (they never change the dynamics) and far smaller than the
+full ``return_trajectory`` record with its point clouds. Interface-quality
+metrics (``ppi_jax.evaluation``) are computed from them after the rollout.
+
 PRNG discipline: episode ``i`` of ``rollout(..., key, ...)`` uses
 ``fold_in(key, i)``, so its result does not depend on ``num_envs``; that key
 is split into named keys for the reset, the policy's ``init`` and its ``act``,
@@ -223,7 +230,13 @@ def _select(live: jax.Array, new, old):
 
 
 def _build_episode_fn(
-    env, policy: Policy, max_steps: int, replan_every: int, return_trajectory: bool
+    env,
+    policy: Policy,
+    max_steps: int,
+    replan_every: int,
+    return_trajectory: bool,
+    step_log: Callable | None = None,
+    carry_log: bool = False,
 ) -> Callable:
     """Returns ``episode(params, episode_key) -> dict`` for ONE episode (unbatched).
 
@@ -246,11 +259,11 @@ def _build_episode_fn(
             live = t < max_steps
             next_state = _select(live, next_state, state)
             next_tally = _select(live, next_tally, tally)
-        record = None
+        record = {}
         if return_trajectory:
             # obs/info describe the state the action was taken in; reward,
             # done and metrics are the outcome of the action (RL transition).
-            record = {
+            record["trajectory"] = {
                 "obs": state.obs,
                 "info": _recorded_info(state.info),
                 "action": action,
@@ -258,6 +271,8 @@ def _build_episode_fn(
                 "done": next_state.done,
                 "metrics": next_state.metrics,
             }
+        if step_log is not None:
+            record["step_log"] = step_log(state, action, next_state)
         return (next_state, next_tally, t + 1), record
 
     def period(params, act_key, loop):
@@ -268,8 +283,10 @@ def _build_episode_fn(
         )
         _check_actions(actions, num_executed, action_shape)
         actions = actions[:num_executed].astype(jnp.float32)
-        (state, tally, t), records = jax.lax.scan(env_step, (state, tally, t), actions)
-        return (state, policy_carry, tally, t), records
+        (state, tally, t_next), records = jax.lax.scan(env_step, (state, tally, t), actions)
+        if carry_log:
+            records["carry_log"] = {"step": t, "carry": policy_carry}
+        return (state, policy_carry, tally, t_next), records
 
     def episode(params, episode_key):
         reset_key, init_key, act_key = jax.random.split(episode_key, 3)
@@ -291,34 +308,46 @@ def _build_episode_fn(
             },
             "policy_carry": policy_carry,
         }
-        if return_trajectory:
-            # (periods, num_executed, ...) -> (max_steps, ...)
-            out["trajectory"] = jax.tree.map(
-                lambda x: x.reshape((-1,) + x.shape[2:])[:max_steps], records
-            )
+        for name in ("trajectory", "step_log"):
+            if name in records:
+                # (periods, num_executed, ...) -> (max_steps, ...)
+                out[name] = jax.tree.map(
+                    lambda x: x.reshape((-1,) + x.shape[2:])[:max_steps], records[name]
+                )
+        if carry_log:
+            out["carry_log"] = records["carry_log"]  # (periods, ...)
         return out
 
     return episode
 
 
 def _compiled_rollout(
-    env, policy, max_steps: int, replan_every: int, return_trajectory: bool
+    env,
+    policy,
+    max_steps: int,
+    replan_every: int,
+    return_trajectory: bool,
+    step_log: Callable | None = None,
+    carry_log: bool = False,
 ) -> Callable:
     """The jitted batched rollout, cached per (env, policy, static settings).
 
     ``jax.jit`` then caches compilations per argument shapes (number of
-    episodes, params structure), so repeated calls do not re-trace.
+    episodes, params structure), so repeated calls do not re-trace. A
+    ``step_log`` function is part of the key by identity: pass the same
+    function object to share the compilation.
     """
 
     def build():
         episode = _build_episode_fn(
-            env, as_policy(policy), max_steps, replan_every, return_trajectory
-        )
+            env, as_policy(policy), max_steps, replan_every, return_trajectory, step_log,
+            carry_log,
+        )  # fmt: skip
         return jax.jit(jax.vmap(episode, in_axes=(None, 0)))
 
     # A Policy is keyed by its two functions, so equal Policies share the cache.
     identity = (env, *policy) if isinstance(policy, Policy) else (env, policy)
-    static = (max_steps, replan_every, return_trajectory)
+    static = (max_steps, replan_every, return_trajectory, step_log, bool(carry_log))
     return _ROLLOUT_CACHE.get_or_build(identity, static, build)
 
 
@@ -331,6 +360,8 @@ def rollout_episodes(
     replan_every: int,
     *,
     return_trajectory: bool = False,
+    step_log: Callable | None = None,
+    carry_log: bool = False,
 ) -> dict:
     """Rolls out one episode per key, batched, as one jitted function.
 
@@ -342,6 +373,10 @@ def rollout_episodes(
       max_steps: env steps per episode.
       replan_every: env steps between policy calls (the chunk prefix executed).
       return_trajectory: also return the per-step trajectory.
+      step_log: optional ``step_log(state, action, next_state) -> pytree``, a pure
+        function recorded at every env step (``state`` is the one ``action`` was
+        taken in, ``next_state`` its outcome), e.g. ``envs_mjx.metrics.ground_truth_step``.
+      carry_log: also record the policy's carry after every policy call.
 
     Returns:
       A dict of per-episode arrays, leading axis E:
@@ -354,7 +389,11 @@ def rollout_episodes(
         ``policy_carry``: the policy's final carry, batched;
         ``trajectory`` (if asked): ``obs`` and ``info`` (minus ``key``) of the
           state each action was taken in, ``action`` (E, T, 2, 8), and the
-          ``reward``, ``done``, ``metrics`` that action led to; T = max_steps.
+          ``reward``, ``done``, ``metrics`` that action led to; T = max_steps;
+        ``step_log`` (if asked): the pytree of ``step_log`` with axes (E, T, ...);
+        ``carry_log`` (if asked): ``step`` (E, P) int32, the env step of each of the
+          P = ceil(max_steps / replan_every) policy calls, and ``carry`` (E, P, ...),
+          the carry that call returned.
     """
     _check_positive_int("max_steps", max_steps)
     _check_positive_int("replan_every", replan_every)
@@ -364,7 +403,11 @@ def rollout_episodes(
             "keys must be a batch of PRNG keys, (E,) typed or (E, 2) raw uint32; "
             f"got shape {tuple(keys.shape)} dtype {keys.dtype}"
         )
-    run = _compiled_rollout(env, policy, max_steps, replan_every, return_trajectory)
+    if step_log is not None and not callable(step_log):
+        raise ValueError(f"step_log must be a function or None; got {type(step_log).__name__}")
+    run = _compiled_rollout(
+        env, policy, max_steps, replan_every, return_trajectory, step_log, carry_log
+    )
     return run(params, keys)
 
 
@@ -378,6 +421,8 @@ def rollout(
     replan_every: int,
     *,
     return_trajectory: bool = False,
+    step_log: Callable | None = None,
+    carry_log: bool = False,
 ) -> dict:
     """Rolls out ``num_envs`` episodes; episode ``i`` uses ``fold_in(key, i)``.
 
@@ -392,4 +437,6 @@ def rollout(
         max_steps,
         replan_every,
         return_trajectory=return_trajectory,
+        step_log=step_log,
+        carry_log=carry_log,
     )

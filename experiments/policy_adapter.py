@@ -17,6 +17,12 @@ training samples:
 
 The policy's chunk ``(2, H, 8)`` starts with the current pose (index 0), so
 the env receives ``actions[1:]`` as ``(H - 1, 2, 8)``.
+
+The rollout carry is a dict: ``query_points (Nq, 3)`` and the interfaces of the
+latest call, ``keyposes (2, K, 8)`` and ``pointflow (K, Nq, 3)`` (the ones the
+model's variant predicts; zeros before the first call). The rollout's
+``carry_log`` thus records every prediction for ``experiments.evaluate`` to
+score against the simulator's ground truth.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from envs_mjx.rollout import Policy as RolloutPolicy
-from ppi_jax import pointcloud
+from ppi_jax import pointcloud, presets
 
 OBJECT_SEGMENT_OFFSET = 3
 
@@ -92,17 +98,24 @@ def make_rollout_policy(
     """
     cfg = policy.config
     segment_id = OBJECT_SEGMENT_OFFSET + int(tracked_object)
+    use_pf, use_kp, _ = presets.stages(cfg)
+    k, nq = int(cfg.num_keyposes), int(cfg.num_query)
+    interfaces = {"keyposes": ((2, k, 8), use_kp), "pointflow": ((k, nq, 3), use_pf)}
 
     def init(params, state, key):
         del params
-        return query_points(
-            state.obs["points"], state.obs["segment"], segment_id, cfg.num_query, key
-        )
+        queries = query_points(state.obs["points"], state.obs["segment"], segment_id, nq, key)
+        carry = {"query_points": queries}
+        carry.update({name: jnp.zeros(shape) for name, (shape, used) in interfaces.items()
+                      if used})  # fmt: skip
+        return carry
 
-    def act(params, state, queries, key):
+    def act(params, state, carry, key):
         obs_key, sample_key = jax.random.split(key)
-        obs = observation(state, queries, cfg, obs_key, crop)
+        obs = observation(state, carry["query_points"], cfg, obs_key, crop)
         out = policy.sample(params, obs, sample_key, sampler=sampler, steps=steps)
-        return chunk_to_env_actions(out["actions"]), queries
+        carry = {name: (out[name][0] if name in interfaces else value)
+                 for name, value in carry.items()}  # fmt: skip
+        return chunk_to_env_actions(out["actions"]), carry
 
     return RolloutPolicy(init=init, act=act)

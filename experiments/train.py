@@ -18,7 +18,6 @@ a message naming them.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -28,6 +27,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from experiments.configs import ppi as ppi_configs
+from ppi_jax.evaluation import wilson_interval  # noqa: F401  (re-exported)
 
 CONFIG_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "ppi.py")
 _CONFIG = config_flags.DEFINE_config_file(
@@ -66,8 +66,14 @@ def validate(config: ml_collections.ConfigDict) -> None:
             f"config.eval.replan_every={e.replan_every} must be < model.horizon="
             f"{config.model.horizon} (index 0 of a chunk is the current pose)"
         )
-    if e.which not in ("best", "latest"):
-        raise ValueError(f"config.eval.which={e.which!r}; valid: best, latest")
+    if e.which not in ("best", "best_success", "latest"):
+        raise ValueError(f"config.eval.which={e.which!r}; valid: best, best_success, latest")
+    if e.which == "best_success" and not config.train.eval_every:
+        raise ValueError(
+            "config.eval.which='best_success' needs config.train.eval_every > 0 "
+            "(success is only known for checkpoints evaluated during training)"
+        )
+    _positive_int(e.train_episodes, "eval.train_episodes")
     if e.sampler not in ("", "ddpm", "ddim"):
         raise ValueError(f"config.eval.sampler={e.sampler!r}; valid: '', ddpm, ddim")
     for name in ("max_steps", "num_inference_steps", "seed"):
@@ -116,77 +122,105 @@ def ensure_demos(config, env=None, log=print) -> None:
 
 def eval_env(config):
     """The env the demonstrations were made in (the store's env_config), or the task default."""
-    import zarr
+    from experiments import evaluate as harness
 
-    from envs_mjx import registry
-
-    env_config = None
-    if os.path.isfile(os.path.join(config.data.path, "zarr.json")):
-        env_config = zarr.open_group(config.data.path, mode="r").attrs.get("env_config")
-    if env_config is None:
-        return registry.load(config.task, num_points=config.demos.num_points)
-    return registry.load(config.task, config=env_config)
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of a success rate."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1 + z * z / n
-    center = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, center - half), min(1.0, center + half)
+    return harness.make_env(config.task, run_config=config)
 
 
 def evaluate(config, workdir: str, env=None, log=print) -> dict:
-    """Closed-loop success of the policy in ``workdir``; writes ``workdir/eval.json``."""
-    import jax
-    import numpy as np
+    """Closed-loop success of the policy in ``workdir``; writes ``workdir/eval.json``.
 
-    from envs_mjx.rollout import rollout
-    from experiments import policy_adapter
-    from ppi_jax.data import input_crop
-    from ppi_jax.policy import load_policy
+    The same code path as ``python -m experiments.evaluate`` (``evaluate_policy``),
+    all ``config.eval.num_episodes`` episodes in one batch; besides the success
+    rate the report has the harness's steps to success, interface errors and
+    hand-table contacts.
+    """
+    from experiments import evaluate as harness
+    from ppi_jax.evaluation import keyframe_rule
 
     e = config.eval
     env = env or eval_env(config)
-    policy, params = load_policy(workdir, which=e.which, ema=e.ema)
-    rollout_policy = policy_adapter.make_rollout_policy(
-        policy,
-        env.tracked_object,
-        crop=input_crop(config.data),
-        sampler=e.sampler or None,
+    rollout_policy, params = harness.ppi_policy(
+        workdir, env, config, which=e.which, ema=e.ema, sampler=e.sampler or None,
         steps=e.num_inference_steps or None,
-    )
-    max_steps = e.max_steps or env.max_episode_steps
-    start = time.perf_counter()
-    result = rollout(
-        env, rollout_policy, params, jax.random.PRNGKey(e.seed), e.num_episodes, max_steps,
-        e.replan_every,
     )  # fmt: skip
-    success = np.asarray(jax.device_get(result["success"]))
-    wall = time.perf_counter() - start
-    lo, hi = wilson_interval(int(success.sum()), success.size)
+    max_steps = e.max_steps or env.max_episode_steps
+    result = harness.evaluate_policy(
+        env, rollout_policy, params, num_episodes=e.num_episodes, max_steps=max_steps,
+        replan_every=e.replan_every, seed=e.seed, batch_size=e.num_episodes,
+        settle_steps=config.demos.settle_steps, rule=keyframe_rule(config.data),
+    )  # fmt: skip
+    summary, wall = result["summary"], result["wall_s"]
+    lo, hi = summary["success_ci95"]
     report = {
         "task": config.task,
-        "num_episodes": int(success.size),
-        "success_rate": float(success.mean()),
+        "num_episodes": summary["num_episodes"],
+        "success_rate": summary["success_rate"],
         "success_ci95": [lo, hi],
-        "final_success_rate": float(np.mean(jax.device_get(result["final_success"]))),
+        "final_success_rate": summary["final_success_rate"],
         "max_steps": int(max_steps),
         "replan_every": int(e.replan_every),
         "checkpoint": e.which,
         "wall_s": wall,
-    }
+        **{k: summary[k] for k in ("mean_steps_to_success", "pointflow_error",
+                                   "keypose_pos_error", "keypose_rot_error",
+                                   "table_contacts_per_episode")},
+    }  # fmt: skip
     with open(os.path.join(workdir, "eval.json"), "w") as f:
         json.dump(report, f, indent=2)
     log(
         f"{config.task}: success {100 * report['success_rate']:.1f}% "
-        f"({int(success.sum())}/{success.size}, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%) "
-        f"in {wall:.0f} s"
+        f"({summary['successes']}/{summary['num_episodes']}, "
+        f"95% CI {100 * lo:.0f}-{100 * hi:.0f}%) in {wall:.0f} s"
     )
     return report
+
+
+# The in-training evaluations draw their episodes from this offset of eval.seed, so
+# the checkpoint picked by success is not picked on the final evaluation's episodes.
+TRAIN_EVAL_SEED_OFFSET = 7919
+
+
+def success_evaluator(config, env=None):
+    """``evaluate(policy, params, step)`` for ``train_and_evaluate``: closed-loop success.
+
+    Runs ``config.eval.train_episodes`` episodes through the harness of
+    ``experiments.evaluate`` (one jitted rollout, compiled once and reused at
+    every evaluation) and returns ``success_rate``, ``final_success_rate``,
+    ``episodes`` and ``eval_s``.
+    """
+    from experiments import evaluate as harness
+    from experiments import policy_adapter
+    from ppi_jax.data import input_crop
+    from ppi_jax.evaluation import keyframe_rule
+
+    e = config.eval
+    env = env or eval_env(config)
+    cache: dict = {}
+
+    def evaluate_fn(policy, params, step):
+        del step
+        if cache.get("source") is not policy:
+            cache["source"] = policy
+            cache["policy"] = policy_adapter.make_rollout_policy(
+                policy, env.tracked_object, crop=input_crop(config.data),
+                sampler=e.sampler or None, steps=e.num_inference_steps or None,
+            )  # fmt: skip
+        result = harness.evaluate_policy(
+            env, cache["policy"], params, num_episodes=e.train_episodes,
+            max_steps=e.max_steps or env.max_episode_steps, replan_every=e.replan_every,
+            seed=e.seed + TRAIN_EVAL_SEED_OFFSET, batch_size=e.train_episodes,
+            settle_steps=config.demos.settle_steps, rule=keyframe_rule(config.data),
+        )  # fmt: skip
+        summary = result["summary"]
+        return {
+            "success_rate": summary["success_rate"],
+            "final_success_rate": summary["final_success_rate"],
+            "episodes": summary["num_episodes"],
+            "eval_s": result["wall_s"],
+        }
+
+    return evaluate_fn
 
 
 def _fmt(value, digits: int = 4) -> str:
@@ -201,8 +235,12 @@ def run(config, workdir: str, *, do_eval: bool = True, env=None, log=print) -> d
     start = time.perf_counter()
     ensure_demos(config, env=env, log=log)
     t_demos = time.perf_counter()
-    summary = train.train_and_evaluate(config, workdir)
+    evaluate_fn = success_evaluator(config, env) if config.train.eval_every else None
+    summary = train.train_and_evaluate(config, workdir, evaluate=evaluate_fn)
     t_train = time.perf_counter()
+    from ppi_jax import plots
+
+    log(f"training curves: {plots.plot_training(workdir, title=config.run_name)}")
     log(
         f"trained to step {summary['step']}: train loss {_fmt(summary['train_loss'])}, "
         f"val loss {_fmt(summary['val_loss'])}, best step {summary['best_step']}, "

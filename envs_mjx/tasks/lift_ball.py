@@ -2,7 +2,8 @@
 
 Scene: one ball (radius ``ball_radius``) resting on the table at a random position around the
 (randomly offset) workspace centre. Success: the ball's lowest point is at least
-``lift_height`` above the table top. Grasps use the "contact" mode: a closed hand touching the
+``lift_height`` above the table top while both hands hold it (a grasp weld or a touch per
+hand), so a ball knocked or tossed upwards does not count. Grasps use the "contact" mode: a closed hand touching the
 ball is welded to it (RLBench-style attach for two-handed squeezes).
 
 Expert: both hands close, come down beside the ball with the palms' narrow side facing it,
@@ -74,9 +75,10 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
 
 
 def success(config, si, data, info, touch) -> jax.Array:
-    del si, data, touch
+    del si, data
     bottom = info["object_pose"][0, 2] - config.ball_radius
-    return bottom - scene.TABLE_TOP_Z >= config.lift_height
+    held = jnp.all(info["grasp"][:, 0] | touch["hand"][:, 0])
+    return (bottom - scene.TABLE_TOP_Z >= config.lift_height) & held
 
 
 def expert(config, si, state) -> jax.Array:

@@ -131,8 +131,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             max_steps=0,  # 0: the env's episode limit
             replan_every=10,  # env steps executed per predicted chunk
             seed=1,
-            which="best",  # checkpoint: best | latest
+            which="best",  # checkpoint: best (val loss) | best_success | latest
             ema=True,
+            # Episodes of each in-training evaluation (every train.eval_every
+            # steps), drawn from another seed than the final evaluation's.
+            train_episodes=16,
             sampler="",  # "": the model's (ddpm | ddim)
             num_inference_steps=0,  # 0: the model's
         )
@@ -159,6 +162,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         )
         c.eval.update(num_episodes=24, replan_every=8)
     else:
-        c.train.update(num_steps=30_000, checkpoint_every=2_000)
+        # Closed-loop success at every checkpoint: keeps a best_success checkpoint.
+        c.train.update(num_steps=30_000, checkpoint_every=2_000, eval_every=2_000)
     c.lock()
     return c

@@ -47,9 +47,9 @@ def smoke_config(tmp_path):
     c.demos.update(num_episodes=6, batch=4, settle_steps=2, num_points=NUM_POINTS)
     c.train.update(
         batch_size=4, num_steps=8, warmup_steps=1, log_every=2, checkpoint_every=4,
-        val_batches=1, progress=False,
+        val_batches=1, progress=False, eval_every=4,
     )  # fmt: skip
-    c.eval.update(num_episodes=3, max_steps=12, replan_every=4)
+    c.eval.update(num_episodes=3, max_steps=12, replan_every=4, train_episodes=2)
     return c
 
 
@@ -74,8 +74,13 @@ def test_demos_train_crash_resume_load_and_evaluate(tmp_path):
     out = train_main.run(config, workdir, env=env, log=logs.append)
     assert out["train"]["start_step"] == 4 and out["train"]["step"] == 8
     steps = [(r["step"], r["split"]) for r in train.read_metrics(workdir)]
+    # The crashed run had no evaluate function; the resumed one evaluates at step 8.
     assert steps == [(2, "train"), (4, "train"), (4, "val"), (6, "train"), (8, "train"),
-                     (8, "val")]  # fmt: skip
+                     (8, "val"), (8, "eval")]  # fmt: skip
+    evals = [r for r in train.read_metrics(workdir) if r["split"] == "eval"]
+    assert evals[0]["episodes"] == 2 and 0.0 <= evals[0]["success_rate"] <= 1.0
+    assert out["train"]["best_success_step"] == 8
+    assert os.path.getsize(os.path.join(workdir, "training.png")) > 1000
     report = out["eval"]
     assert report["num_episodes"] == 3 and 0.0 <= report["success_rate"] <= 1.0
     lo, hi = report["success_ci95"]

@@ -1,0 +1,507 @@
+"""Closed-loop evaluation of a trained PPI policy, or of the scripted expert, on envs_mjx tasks.
+
+    python -m experiments.evaluate --workdir runs/lift_ball_cpu_ppi --num_episodes 1000
+    python -m experiments.evaluate --workdir runs/push_box --sampler ddim --steps 20 \\
+        --replan_every 10 --batch_size 64
+    python -m experiments.evaluate --policy expert --tasks lift_ball push_box --out runs/experts
+
+Per task and variant, ``--num_episodes`` episodes run as jitted batched rollouts
+(``envs_mjx.rollout``: reset, every policy call and every env step inside one
+compiled function), ``--batch_size`` episodes at a time, looping over batches on
+the host with a progress bar. Episode ``i`` uses ``fold_in(key(--seed), i)``
+whatever the batch size (a short last batch is padded with the next keys and
+the extra episodes dropped, so it reuses the compiled program): the results are
+a deterministic function of the seed.
+
+Reported (``ppi_jax.evaluation`` has the exact definitions): success rate with a
+95 % Wilson interval, steps to success, the interface quality of the policy's
+predictions against the simulator's ground truth (pointflow error over the
+predicted keyframes, keypose position / rotation error at the first predicted
+keyframe) and hand-table contacts per episode (``envs_mjx.metrics``). Printed as
+a table (errors in mm and degrees) and written to ``OUT/eval/<task>.json``
+(``<task>-<variant>.json`` for a non-default variant; SI units, per-episode
+arrays and the summary), OUT being ``--out`` or the workdir.
+
+``--policy ppi`` (default) loads the policy of ``--workdir`` (``load_policy``)
+and evaluates it in the env its demonstrations were made in (the store's env
+config when the store is there). ``--policy expert`` runs the task's scripted
+expert through the same harness and needs no checkpoint: it must reproduce the
+expert's measured success (README), a check that harness and experts agree.
+A variant other than ``default`` is the env config override ``variant=<name>``.
+``experiments/train.py`` evaluates through :func:`evaluate_policy` as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from envs_mjx import metrics as env_metrics
+from envs_mjx.rollout import episode_keys, expert_policy, rollout_episodes
+from ppi_jax import evaluation
+
+DEFAULT_VARIANT = "default"
+DEFAULT_BATCH_SIZE = 32  # CPU rollouts stay <= 64 (README, known issues)
+DEFAULT_REPLAN_EVERY = 10
+DEFAULT_SETTLE_STEPS = 10
+
+
+# ---------------------------------------------------------------- envs and policies
+def load_run_config(workdir: str):
+    """``workdir/config.json`` as a ConfigDict, or None when there is none."""
+    import ml_collections
+
+    path = os.path.join(workdir, "config.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return ml_collections.ConfigDict(json.load(f))
+
+
+def make_env(task: str, variant: str = DEFAULT_VARIANT, run_config=None):
+    """The env of ``task``; with a run config, the one its demonstrations used.
+
+    For the run's own task the env config stored with its demonstrations
+    (``config.data.path``) is used when the store exists; otherwise, and for
+    other tasks, the task default with the run's cloud size. A variant other
+    than ``default`` is passed as the env config override ``variant=<name>``.
+    """
+    from envs_mjx import registry
+
+    env_config = None
+    if run_config is not None:
+        data_path = run_config.get("data", {}).get("path", "")
+        if (
+            task == run_config.get("task")
+            and data_path
+            and os.path.isfile(os.path.join(data_path, "zarr.json"))
+        ):
+            import zarr
+
+            env_config = zarr.open_group(data_path, mode="r").attrs.get("env_config")
+        if env_config is None and "demos" in run_config:
+            env_config = {"num_points": int(run_config.demos.num_points)}
+    overrides = {} if variant == DEFAULT_VARIANT else {"variant": variant}
+    return registry.load(task, config=env_config, **overrides)
+
+
+# Policy functions are pure functions of the policy spec (model_config.json +
+# normalizer.json), so loads of the same spec share them, and rollout policies are
+# shared per (policy, env, settings): repeated evaluations in one process (a
+# notebook, a trainer evaluating every N steps) reuse the compiled rollout.
+_POLICIES: dict[str, Any] = {}
+_ROLLOUT_POLICIES: dict[tuple, tuple] = {}
+_MAX_CACHED = 8
+
+
+def _spec_text(workdir: str) -> str:
+    parts = []
+    for name in ("model_config.json", "normalizer.json"):
+        with open(os.path.join(workdir, name)) as f:
+            parts.append(f.read())
+    return "\n".join(parts)
+
+
+def load_ppi_policy(workdir: str, which="best", ema: bool = True):
+    """``ppi_jax.policy.load_policy`` whose policy functions are shared between loads
+    of the same spec (the weights are always read afresh); returns (policy, params)."""
+    from ppi_jax.policy import load_policy
+
+    policy, params = load_policy(workdir, which=which, ema=ema)
+    spec = _spec_text(workdir)
+    if spec not in _POLICIES and len(_POLICIES) >= _MAX_CACHED:
+        _POLICIES.pop(next(iter(_POLICIES)))
+    return _POLICIES.setdefault(spec, policy), params
+
+
+def ppi_policy(
+    workdir: str,
+    env,
+    run_config=None,
+    *,
+    which="best",
+    ema: bool = True,
+    sampler: str | None = None,
+    steps: int | None = None,
+    loaded=None,
+):
+    """The policy of ``workdir`` as a rollout policy for ``env``; returns (policy, params).
+
+    The input crop is the run's ``data`` crop box. ``loaded``: an already loaded
+    ``(ppi_jax policy, params)`` (several tasks, one load).
+    """
+    from experiments import policy_adapter
+    from ppi_jax.data import input_crop
+
+    policy, params = loaded or load_ppi_policy(workdir, which=which, ema=ema)
+    crop = input_crop(run_config.data) if run_config is not None and "data" in run_config else None
+    crop_key = None if crop is None else tuple(np.concatenate(crop).tolist())
+    key = (id(policy), id(env), int(env.tracked_object), crop_key, sampler or None, steps or None)
+    if key not in _ROLLOUT_POLICIES:
+        if len(_ROLLOUT_POLICIES) >= _MAX_CACHED:
+            _ROLLOUT_POLICIES.pop(next(iter(_ROLLOUT_POLICIES)))
+        rollout_policy = policy_adapter.make_rollout_policy(
+            policy, env.tracked_object, crop=crop, sampler=sampler or None, steps=steps or None
+        )
+        # The entry holds policy and env, so their ids stay unambiguous while it lives.
+        _ROLLOUT_POLICIES[key] = (policy, env, rollout_policy)
+    return _ROLLOUT_POLICIES[key][2], params
+
+
+# ------------------------------------------------------------------------ harness
+def interface_predictions(carry) -> dict | None:
+    """Query points and predicted interfaces from a logged policy carry, None if absent.
+
+    ``carry``: the ``carry_log["carry"]`` of a rollout, (E, P, ...) leaves; the PPI
+    adapter's carry is a dict with ``query_points`` and the predicted ``keyposes`` /
+    ``pointflow`` (experiments/policy_adapter.py); the expert's is its plan.
+    """
+    if not isinstance(carry, dict) or "query_points" not in carry:
+        return None
+    return {
+        "query_points": np.asarray(carry["query_points"][:, 0]),  # fixed at reset
+        "keyposes": None if "keyposes" not in carry else np.asarray(carry["keyposes"]),
+        "pointflow": None if "pointflow" not in carry else np.asarray(carry["pointflow"]),
+    }
+
+
+def score_episodes(
+    result: dict,
+    *,
+    max_steps: int,
+    tracked_object: int,
+    settle_steps: int = DEFAULT_SETTLE_STEPS,
+    rule: evaluation.KeyframeRule = evaluation.DEFAULT_RULE,
+) -> dict[str, np.ndarray]:
+    """Per-episode results of one rollout batch (host arrays, leading axis E).
+
+    ``result``: ``rollout_episodes(..., step_log=envs_mjx.metrics.ground_truth_step,
+    carry_log=True)`` fetched to the host.
+    """
+    steps = np.asarray(result["steps_to_success"], np.int64)
+    log = result["step_log"]
+    episodes = {
+        "success": np.asarray(result["success"], bool),
+        "final_success": np.asarray(result["final_success"], bool),
+        "steps_to_success": steps,
+        **env_metrics.table_contact_counts(log["table_contacts"]),
+    }
+    preds = interface_predictions(result["carry_log"]["carry"])
+    if preds is None:
+        nan = np.full(steps.shape, np.nan)
+        episodes.update({name: nan for name in evaluation.INTERFACE_METRICS})
+        episodes["scored_calls"] = np.zeros(steps.shape, np.int64)
+        return episodes
+    errors = evaluation.interface_errors(
+        call_steps=np.asarray(result["carry_log"]["step"]),
+        lengths=evaluation.scored_lengths(steps, settle_steps, max_steps),
+        joint_vel=np.asarray(log["joint_vel"]),
+        openness=np.asarray(log["action"])[..., 7],
+        proprio=np.asarray(log["proprio"]),
+        object_pose=np.asarray(log["object_pose"])[:, :, tracked_object],
+        query_points=preds["query_points"],
+        keyposes=preds["keyposes"],
+        pointflow=preds["pointflow"],
+        rule=rule,
+    )
+    return {**episodes, **errors}
+
+
+def evaluate_policy(
+    env,
+    policy,
+    params: Any,
+    *,
+    num_episodes: int,
+    max_steps: int,
+    replan_every: int,
+    seed: int = 0,
+    batch_size: int | None = None,
+    settle_steps: int = DEFAULT_SETTLE_STEPS,
+    rule: evaluation.KeyframeRule = evaluation.DEFAULT_RULE,
+    progress: bool = False,
+    desc: str | None = None,
+) -> dict:
+    """Rolls out ``num_episodes`` episodes in batches and scores them.
+
+    Args:
+      env: an envs_mjx env; policy: an ``envs_mjx.rollout`` policy; params: its params.
+      num_episodes: episodes; episode ``i`` uses ``fold_in(key(seed), i)``.
+      max_steps, replan_every: as in ``rollout_episodes``.
+      batch_size: episodes per jitted call (default min(32, num_episodes)); the
+        last batch is padded to it, so one program serves every batch.
+      settle_steps, rule: the scored segment and the keyframe rule of the
+        interface metrics (``ppi_jax.evaluation``).
+      progress: show a tqdm bar over batches.
+    Returns:
+      ``episodes``: (num_episodes,) arrays of :func:`score_episodes`;
+      ``summary``: ``evaluation.summarize_episodes`` of them;
+      ``wall_s``, ``first_batch_s`` (includes the compilation) and ``batch_size``.
+    """
+    for name, value in (("num_episodes", num_episodes), ("max_steps", max_steps),
+                        ("replan_every", replan_every)):  # fmt: skip
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    batch_size = min(int(batch_size or DEFAULT_BATCH_SIZE), num_episodes)
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    key = jax.random.PRNGKey(seed)
+    parts, successes = [], 0
+    start = time.perf_counter()
+    first_batch_s = None
+    num_batches = math.ceil(num_episodes / batch_size)
+    bar = tqdm(range(num_batches), desc=desc, unit="batch", disable=not progress, leave=False)
+    for b in bar:
+        first = b * batch_size
+        keys = episode_keys(key, batch_size, first)
+        result = rollout_episodes(
+            env, policy, params, keys, max_steps, replan_every,
+            step_log=env_metrics.ground_truth_step, carry_log=True,
+        )  # fmt: skip
+        keep = min(batch_size, num_episodes - first)
+        result = jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], jax.device_get(result))
+        part = score_episodes(
+            result, max_steps=max_steps, tracked_object=int(env.tracked_object),
+            settle_steps=settle_steps, rule=rule,
+        )  # fmt: skip
+        parts.append(part)
+        successes += int(part["success"].sum())
+        if first_batch_s is None:
+            first_batch_s = time.perf_counter() - start
+        bar.set_postfix(success=f"{successes}/{first + keep}")
+    bar.close()
+    episodes = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+    return {
+        "episodes": episodes,
+        "summary": evaluation.summarize_episodes(episodes),
+        "wall_s": time.perf_counter() - start,
+        "first_batch_s": first_batch_s,
+        "batch_size": batch_size,
+    }
+
+
+# ------------------------------------------------------------------------ reports
+def _jsonable(value):
+    """Numpy -> JSON-ready Python (lists, ints, floats; NaN -> None)."""
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def report_name(task: str, variant: str) -> str:
+    return task if variant == DEFAULT_VARIANT else f"{task}-{variant}"
+
+
+def write_report(out_dir: str, task: str, variant: str, report: dict) -> str:
+    """Writes ``out_dir/eval/<task>[-<variant>].json`` atomically; returns its path."""
+    directory = os.path.join(out_dir, "eval")
+    os.makedirs(directory, exist_ok=True)
+    path = os.path.join(directory, report_name(task, variant) + ".json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(_jsonable(report), f, indent=1)
+    os.replace(path + ".tmp", path)
+    return path
+
+
+def _scaled(value, scale: float, digits: int) -> str:
+    return "n/a" if value is None else f"{value * scale:.{digits}f}"
+
+
+def format_table(reports: list[dict]) -> str:
+    """One row per (task, variant); errors in mm / degrees."""
+    header = ("task", "variant", "policy", "episodes", "success % [95% CI]", "steps",
+              "pointflow mm", "keypose mm", "keypose deg", "table contacts/ep")  # fmt: skip
+    rows = [header]
+    for r in reports:
+        s = r["summary"]
+        lo, hi = s["success_ci95"]
+        rows.append((
+            r["task"], r["variant"], r["policy"], str(s["num_episodes"]),
+            f"{100 * s['success_rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]",
+            _scaled(s["mean_steps_to_success"], 1, 1),
+            _scaled(s.get("pointflow_error"), 1e3, 1),
+            _scaled(s.get("keypose_pos_error"), 1e3, 1),
+            _scaled(s.get("keypose_rot_error"), 180 / math.pi, 1),
+            _scaled(s.get("table_contacts_per_episode"), 1, 2),
+        ))  # fmt: skip
+    widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) for row in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- CLI
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--workdir", default="", help="training run directory (the policy)")
+    parser.add_argument(
+        "--policy",
+        choices=("ppi", "expert"),
+        default="ppi",
+        help="the workdir's PPI policy, or the task's scripted expert",
+    )
+    parser.add_argument(
+        "--tasks", nargs="+", default=None, help="tasks to evaluate (default: the run's task)"
+    )
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        default=[DEFAULT_VARIANT],
+        help="env variants; not 'default' = env config override variant=<name>",
+    )
+    parser.add_argument("--num_episodes", type=int, default=100)
+    parser.add_argument(
+        "--batch_size",
+        type=int,
+        default=None,
+        help=f"episodes per jitted rollout (default {DEFAULT_BATCH_SIZE})",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="episode i uses fold_in(key(seed), i)")
+    parser.add_argument(
+        "--sampler",
+        choices=("ddpm", "ddim"),
+        default=None,
+        help="diffusion sampler (default: the run's eval / model setting)",
+    )
+    parser.add_argument("--steps", type=int, default=None, help="denoising steps")
+    parser.add_argument(
+        "--replan_every",
+        type=int,
+        default=None,
+        help="env steps per predicted chunk (default: the run's eval setting)",
+    )
+    parser.add_argument(
+        "--max_steps",
+        type=int,
+        default=None,
+        help="env steps per episode (default: the env's episode limit)",
+    )
+    parser.add_argument("--which", default=None, help="checkpoint: best | latest | a step")
+    parser.add_argument("--out", default="", help="results go to OUT/eval (default: workdir)")
+    parser.add_argument("--no_progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def _settings(args, run_config) -> dict:
+    """Resolved evaluation settings: flags first, then the run's eval config, then defaults."""
+    e = run_config.get("eval", {}) if run_config is not None else {}
+    d = run_config.get("demos", {}) if run_config is not None else {}
+    which = args.which or e.get("which", "best")
+    return {
+        "replan_every": args.replan_every or e.get("replan_every") or DEFAULT_REPLAN_EVERY,
+        "max_steps": args.max_steps or e.get("max_steps") or None,
+        "sampler": args.sampler or e.get("sampler") or None,
+        "steps": args.steps or e.get("num_inference_steps") or None,
+        "which": int(which) if str(which).isdigit() else which,
+        "ema": bool(e.get("ema", True)),
+        "settle_steps": int(d.get("settle_steps", DEFAULT_SETTLE_STEPS)),
+        "rule": evaluation.keyframe_rule(run_config.get("data") if run_config else None),
+    }
+
+
+def prepare(args) -> dict:
+    """Checks the flags and builds the envs before any rollout (ValueError names the problem).
+
+    Returns the run config (or None), the settings, the output directory and the
+    ``(task, variant, env)`` list.
+    """
+    if args.policy == "ppi" and not args.workdir:
+        raise ValueError("--policy ppi needs --workdir (a training run directory)")
+    run_config = load_run_config(args.workdir) if args.workdir else None
+    if args.policy == "ppi" and run_config is None:
+        raise ValueError(f"{args.workdir} has no config.json: not a training run directory")
+    tasks = args.tasks or ([run_config.task] if run_config is not None and "task" in run_config
+                           else None)  # fmt: skip
+    if not tasks:
+        raise ValueError("no task: pass --tasks (the workdir's config names none)")
+    out_dir = args.out or args.workdir
+    if not out_dir:
+        raise ValueError("nowhere to write: pass --out or --workdir")
+    if args.num_episodes < 1 or (args.batch_size is not None and args.batch_size < 1):
+        raise ValueError("--num_episodes and --batch_size must be >= 1")
+    envs = [(task, variant, make_env(task, variant, run_config))
+            for task in tasks for variant in args.variants]  # fmt: skip
+    return {"run_config": run_config, "settings": _settings(args, run_config),
+            "out_dir": out_dir, "envs": envs}  # fmt: skip
+
+
+def run(args, prepared: dict | None = None, log=print) -> list[dict]:
+    """Evaluates every (task, variant) of ``args``; returns the reports it wrote."""
+    prepared = prepared or prepare(args)
+    run_config, s = prepared["run_config"], prepared["settings"]
+    loaded = None
+    if args.policy == "ppi":
+        loaded = load_ppi_policy(args.workdir, which=s["which"], ema=s["ema"])
+    reports = []
+    for task, variant, env in prepared["envs"]:
+        if args.policy == "ppi":
+            policy, params = ppi_policy(args.workdir, env, run_config, sampler=s["sampler"],
+                                        steps=s["steps"], loaded=loaded)  # fmt: skip
+        else:
+            policy, params = expert_policy(env), None
+        max_steps = s["max_steps"] or env.max_episode_steps
+        result = evaluate_policy(
+            env, policy, params, num_episodes=args.num_episodes, max_steps=max_steps,
+            replan_every=s["replan_every"], seed=args.seed, batch_size=args.batch_size,
+            settle_steps=s["settle_steps"], rule=s["rule"], progress=not args.no_progress,
+            desc=f"{task}/{variant}",
+        )  # fmt: skip
+        ppi = args.policy == "ppi"
+        report = {
+            "task": task,
+            "variant": variant,
+            "policy": args.policy,
+            "workdir": os.path.abspath(args.workdir) if args.workdir else None,
+            "checkpoint": s["which"] if ppi else None,
+            "sampler": s["sampler"] if ppi else None,
+            "steps": s["steps"] if ppi else None,
+            "seed": args.seed,
+            "num_episodes": args.num_episodes,
+            "batch_size": result["batch_size"],
+            "max_steps": max_steps,
+            "replan_every": s["replan_every"],
+            "settle_steps": s["settle_steps"],
+            "keyframe_rule": s["rule"]._asdict(),
+            "summary": result["summary"],
+            "wall_s": result["wall_s"],
+            "first_batch_s": result["first_batch_s"],
+            "episodes": result["episodes"],
+        }
+        path = write_report(prepared["out_dir"], task, variant, report)
+        log(f"{report_name(task, variant)}: {result['summary']['successes']}/"
+            f"{args.num_episodes} successes in {result['wall_s']:.0f} s -> {path}")  # fmt: skip
+        reports.append(report)
+    log(format_table(reports))
+    return reports
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        prepared = prepare(args)
+    except (ValueError, FileNotFoundError) as error:  # bad flags or directories: no traceback
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    run(args, prepared)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
