@@ -23,7 +23,7 @@ import sys
 import time
 
 import ml_collections
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from experiments.configs import ppi as ppi_configs
@@ -257,6 +257,8 @@ def run(config, workdir: str, *, do_eval: bool = True, env=None, log=print) -> d
 def main(argv) -> int:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    # Orbax logs every save and restore at INFO through absl; keep the console readable.
+    logging.set_verbosity(logging.WARNING)
     config = _CONFIG.value
     workdir = _WORKDIR.value or os.path.join("runs", config.run_name)
     try:

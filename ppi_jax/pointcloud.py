@@ -168,9 +168,13 @@ def farthest_point_sample(
     xyz = jnp.asarray(xyz)
     _check_points("xyz", xyz)
     _check_positive_int("num_samples", num_samples)
+    all_valid = valid is None
     valid = _check_valid(valid, xyz)
     batch = xyz.shape[0]
-    if key is None:
+    if key is None and all_valid:
+        # (Not argmax of a constant mask: XLA spends seconds constant-folding it.)
+        start = jnp.zeros((batch,), jnp.int32)
+    elif key is None:
         # First valid index: 0 when every point is valid (or none is).
         start = jnp.argmax(valid, axis=-1).astype(jnp.int32)
     else:
