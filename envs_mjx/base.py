@@ -58,14 +58,26 @@ class TaskDef(NamedTuple):
       instructions: language instruction strings; ``info["instruction"]`` indexes them.
       default_config: () -> ConfigDict with the common keys of ``common_config`` plus the
         task's own.
-      add_objects: (spec, config) -> object body names (world children with a free joint).
-      init: (key, config) -> (object_qpos (n, 7) [xyz, wxyz], extra_info dict of arrays).
+      add_objects: (spec, config) -> object body names, in ``info["object_pose"]`` order.
+        An object is a world child with a free joint (a loose object) or, for articulated
+        objects, a moving part without one (a drawer on a slide joint under a fixed or mocap
+        cabinet); see `scene.build_scene`. ``object_pose`` is the 6D pose of each object body
+        (a drawer's pose is the drawer body's, which moves along its slide); a child body
+        that is not an object (a laptop's lid) belongs to its nearest object ancestor for
+        segmentation and contacts, and grasp welds attach to the object bodies.
+      init: (key, config) -> (object_qpos (n_free, 7) [xyz, wxyz] for the objects with a free
+        joint, in object order (n_free = n when all are loose), extra_info dict of arrays).
       success: (config, scene_info, data, info, touch) -> () bool, where ``touch`` is the
         dict returned by `contact_summary`.
       expert: (config, scene_info, state) -> (T, 2, 8) plan, T <= max_episode_steps.
       tracked_object: index of the object carrying the pointflow labels.
       mocap: optional (config, info) -> (pos (k, 3), quat wxyz (k, 4)) placing the task's own
-        mocap bodies (markers such as a target area), in increasing mocap index order.
+        mocap bodies (markers such as a target area, a cabinet), in increasing mocap index
+        order.
+      joint_qpos: optional (config, info) -> {joint name: () qpos} setting the task's hinge /
+        slide joints at reset (``SceneInfo.task_joint_names``: drawer slides, a lid hinge);
+        ``info`` holds init's extra_info, so randomness comes from init's key. Joints it
+        does not name start at their reference position (qpos0).
     """
 
     name: str
@@ -77,6 +89,7 @@ class TaskDef(NamedTuple):
     expert: Callable
     tracked_object: int = 0
     mocap: Callable | None = None
+    joint_qpos: Callable | None = None
 
 
 def common_config() -> ml_collections.ConfigDict:
@@ -181,10 +194,36 @@ def mat_to_quat_wxyz(mat: jax.Array) -> jax.Array:
 
 
 def object_poses(si: scene.SceneInfo, data: mjx.Data) -> jax.Array:
-    """(n_obj, 7) [x, y, z, qx, qy, qz, qw] of every task object."""
+    """(n_obj, 7) [x, y, z, qx, qy, qz, qw] of every task object's body (world frame).
+
+    For a moving part of an articulated object (a drawer) this is the part's own body pose.
+    """
     pos = data.xpos[si.object_body]
     quat = robot.wxyz_to_xyzw(data.xquat[si.object_body])
     return jnp.concatenate([pos, quat], axis=-1)
+
+
+def mocap_parents(m: mujoco.MjModel) -> np.ndarray:
+    """(k,) ids of the mocap bodies that have child bodies (a cabinet carrying drawers)."""
+    parents = set(int(p) for p in m.body_parentid[1:])
+    return np.array([b for b in range(1, m.nbody) if m.body_mocapid[b] >= 0 and b in parents])
+
+
+def carry_mocap_children(model: mjx.Model, data: mjx.Data, bodies: np.ndarray) -> mjx.Model:
+    """``model`` with the mocap pose of each body in ``bodies`` as its model pose.
+
+    MJX's kinematics places a body's children from the parent's model pose
+    (``body_pos``/``body_quat``) and only then overwrites the mocap bodies' own poses, so
+    the children of a mocap body would stay at the spec pose. Writing the mocap pose into the
+    model (per env under ``vmap``, like the grasp welds' ``eq_data``) makes them follow.
+    """
+    if bodies.size == 0:
+        return model
+    mocap = model.body_mocapid[bodies]
+    return model.replace(
+        body_pos=model.body_pos.at[bodies].set(data.mocap_pos[mocap]),
+        body_quat=model.body_quat.at[bodies].set(data.mocap_quat[mocap]),
+    )
 
 
 def proprio(si: scene.SceneInfo, data: mjx.Data) -> jax.Array:
@@ -374,6 +413,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
     mjx_model = mjx.put_model(mj_model)
     roles = geom_roles(mj_model, si)
     task_mocap_ids = np.setdiff1d(np.arange(mj_model.nmocap), si.mocap_id)
+    carriers = mocap_parents(mj_model)
     if task_mocap_ids.size and task.mocap is None:
         raise ValueError(f"task {task.name!r} adds mocap bodies but defines no mocap placement")
     cams = scene.default_cameras(config.camera_width, config.camera_height)
@@ -417,9 +457,24 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         init_key, instr_key, obs_key, next_key = jax.random.split(key, 4)
         object_qpos, extra = task.init(init_key, config)
         qpos = jnp.asarray(si.home_qpos, jnp.float32)
-        for j in range(n):  # static loop over a handful of objects
+        free = si.free_objects
+        if object_qpos.shape != (free.size, 7):
+            raise ValueError(
+                f"task {task.name!r}: init must return ({free.size}, 7) qpos for its free "
+                f"objects, got {object_qpos.shape}"
+            )
+        for row, j in enumerate(free):  # static loop over a handful of objects
             adr = int(si.object_qpos_adr[j])
-            qpos = qpos.at[adr : adr + 7].set(object_qpos[j])
+            qpos = qpos.at[adr : adr + 7].set(object_qpos[row])
+        if task.joint_qpos is not None:
+            for name, value in task.joint_qpos(config, extra).items():
+                if name not in si.task_joint_names:
+                    raise ValueError(
+                        f"task {task.name!r}: joint_qpos names {name!r}, not one of its "
+                        f"joints {si.task_joint_names}"
+                    )
+                adr = int(si.task_joint_qpos_adr[si.task_joint_names.index(name)])
+                qpos = qpos.at[adr].set(value)
         mocap_pos = jnp.zeros((mj_model.nmocap, 3)).at[si.mocap_id].set(si.home_tcp_pos)
         mocap_quat = (
             jnp.zeros((mj_model.nmocap, 4))
@@ -438,7 +493,8 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         )
         # Poses and contacts are all a reset needs (observations, success); mjx.step recomputes
         # everything else from qpos/qvel, and skipping the full forward halves reset's compile.
-        data = mjx.collision(mjx_model, mjx.kinematics(mjx_model, data))
+        model = carry_mocap_children(mjx_model, data, carriers)
+        data = mjx.collision(model, mjx.kinematics(model, data))
         info = {
             "object_pose": object_poses(si, data),
             "instruction": jax.random.randint(instr_key, (), 0, len(task.instructions)),
@@ -494,6 +550,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         model = mjx_model.replace(
             eq_data=mjx_model.eq_data.at[grasp_eq_flat].set(rows.reshape(-1, rows.shape[-1]))
         )
+        model = carry_mocap_children(model, data, carriers)
         data = physics(model, data, target)
         key, obs_key = jax.random.split(info["key"])
         info = {

@@ -13,6 +13,10 @@ _TASK_MODULES = {
     "lift_ball": "envs_mjx.tasks.lift_ball",
     "push_box": "envs_mjx.tasks.push_box",
     "lift_tray": "envs_mjx.tasks.lift_tray",
+    "put_item_in_drawer": "envs_mjx.tasks.put_item_in_drawer",
+    "pick_laptop": "envs_mjx.tasks.pick_laptop",
+    "handover_item_easy": "envs_mjx.tasks.handover_item_easy",
+    "sweep_to_dustpan": "envs_mjx.tasks.sweep_to_dustpan",
 }
 ALL_TASKS: tuple[str, ...] = tuple(_TASK_MODULES)
 

@@ -55,8 +55,8 @@ class SceneInfo:
     hand_geoms: np.ndarray  # (2, 3) palm, left finger, right finger geom ids
     table_geom: int  # the table-top plane the hands collide with
     object_body: np.ndarray  # (n,) object body ids
-    object_qpos_adr: np.ndarray  # (n,) qpos address of each object's free joint
-    object_dof_adr: np.ndarray  # (n,) dof address of each object's free joint
+    object_qpos_adr: np.ndarray  # (n,) qpos address of each object's free joint, -1 if none
+    object_dof_adr: np.ndarray  # (n,) dof address of each object's free joint, -1 if none
     grasp_eq: np.ndarray  # (2, n) equality ids of the hand-object grasp welds
     geom_segment: np.ndarray  # (ngeom,) int32 entity id per geom
     home_qpos: np.ndarray  # (nq,) arms at home, fingers open, objects at their spec pose
@@ -64,10 +64,24 @@ class SceneInfo:
     home_tcp_quat: np.ndarray  # (2, 4) xyzw grasp point orientation at home
     reach_lo: np.ndarray  # (2, 3)
     reach_hi: np.ndarray  # (2, 3)
+    # Articulated objects: the task's hinge / slide joints (drawer slides, a laptop's lid
+    # hinge), i.e. every joint that is neither an arm joint nor an object's free joint.
+    task_joint_names: tuple[str, ...] = ()  # (k,) in model order
+    task_joint_qpos_adr: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros(0, np.int64)
+    )  # (k,)
+    task_joint_dof_adr: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros(0, np.int64)
+    )  # (k,)
 
     @property
     def n_objects(self) -> int:
         return int(self.object_body.shape[0])
+
+    @property
+    def free_objects(self) -> np.ndarray:
+        """(n_free,) indices of the objects that have a free joint, in object order."""
+        return np.flatnonzero(self.object_qpos_adr >= 0)
 
 
 def default_cameras(width: int = 48, height: int = 48) -> tuple[CameraSpec, ...]:
@@ -180,8 +194,22 @@ def _top_body(m: mujoco.MjModel, body: int) -> int:
     return body
 
 
+def _owner_object(m: mujoco.MjModel, body: int, object_index: dict) -> int:
+    """Index of the nearest object body among ``body`` and its ancestors, -1 if none."""
+    while body != 0:
+        if body in object_index:
+            return object_index[body]
+        body = int(m.body_parentid[body])
+    return -1
+
+
 def geom_segments(m: mujoco.MjModel, object_bodies: Sequence[int]) -> np.ndarray:
     """Entity id per geom: 0 background, 1 left arm, 2 right arm, 3 + i object i.
+
+    A geom belongs to object i when object i's body is its body or the nearest object body
+    among its ancestors: a laptop's lid (a child body that is not an object itself) belongs to
+    the laptop, a drawer (an object) to itself rather than to its cabinet, and the geoms of a
+    non-object body with no object above it (a cabinet's carcass) are background.
 
     Returns:
       (ngeom,) int32.
@@ -193,8 +221,9 @@ def geom_segments(m: mujoco.MjModel, object_bodies: Sequence[int]) -> np.ndarray
         # World geoms (the arms' base columns among them) are classified by their name.
         top = _top_body(m, body) if body != 0 else 0
         name = m.body(top).name if body != 0 else m.geom(g).name
-        if top in object_index:
-            seg[g] = 3 + object_index[top]
+        owner = _owner_object(m, body, object_index)
+        if owner >= 0:
+            seg[g] = 3 + owner
         elif name.startswith(ARM_PREFIXES[0]):
             seg[g] = 1
         elif name.startswith(ARM_PREFIXES[1]):
@@ -213,8 +242,12 @@ def build_scene(
     """Compiles table, arms and the task's objects; returns the model and its indices.
 
     Args:
-      add_objects: edits the spec and returns the names of the task's object bodies, each a
-        child of the world body with a free joint, in the order of ``info["object_pose"]``.
+      add_objects: edits the spec and returns the names of the task's object bodies, in the
+        order of ``info["object_pose"]``. An object body is either a child of the world body
+        with a free joint (a loose object) or any body without one (a moving part of an
+        articulated object, e.g. a drawer on a slide joint under a fixed or mocap cabinet).
+        Other hinge / slide joints the task adds (a lid hinge inside an object) are listed in
+        ``SceneInfo.task_joint_names``.
       timestep: physics step (s).
       solver_iterations, ls_iterations: constraint solver budget (static in MJX).
       arm_kwargs: extra keyword arguments of ``robot.add_panda_arm`` (gains, damping).
@@ -234,12 +267,23 @@ def build_scene(
     arm_qpos = np.array([[m.jnt_qposadr[jid(j)] for j in arm.joints] for arm in arms])
     arm_dof = np.array([[m.jnt_dofadr[jid(j)] for j in arm.joints] for arm in arms])
     object_body = np.array([m.body(n).id for n in object_names], dtype=np.int64)
-    free_joints = []
+    free = mujoco.mjtJoint.mjJNT_FREE
+    free_joints = []  # per object: its free joint id, or -1
     for b in object_body:
         joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] == b]
-        if len(joints) != 1 or m.jnt_type[joints[0]] != mujoco.mjtJoint.mjJNT_FREE:
-            raise ValueError(f"object body {m.body(b).name!r} needs exactly one free joint")
-        free_joints.append(joints[0])
+        has_free = [j for j in joints if m.jnt_type[j] == free]
+        if has_free and len(joints) != 1:
+            raise ValueError(f"object body {m.body(b).name!r} has a free joint and other joints")
+        free_joints.append(has_free[0] if has_free else -1)
+    not_task = {jid(j) for arm in arms for j in arm.joints} | set(free_joints)
+    task_joints = [j for j in range(m.njnt) if j not in not_task]
+    scalar_types = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+    for j in task_joints:
+        if m.jnt_type[j] not in scalar_types:
+            raise ValueError(
+                f"joint {m.joint(j).name!r}: a free joint must belong to an object body and "
+                "other task joints must be hinges or slides"
+            )
     grasp_eq = np.array(
         [[m.equality(f"{p}grasp/{n}").id for n in object_names] for p in ARM_PREFIXES],
         dtype=np.int64,
@@ -270,8 +314,12 @@ def build_scene(
         ),
         table_geom=int(m.geom("table_plane").id),
         object_body=object_body,
-        object_qpos_adr=np.array([m.jnt_qposadr[j] for j in free_joints], dtype=np.int64),
-        object_dof_adr=np.array([m.jnt_dofadr[j] for j in free_joints], dtype=np.int64),
+        object_qpos_adr=np.array(
+            [m.jnt_qposadr[j] if j >= 0 else -1 for j in free_joints], dtype=np.int64
+        ),
+        object_dof_adr=np.array(
+            [m.jnt_dofadr[j] if j >= 0 else -1 for j in free_joints], dtype=np.int64
+        ),
         grasp_eq=grasp_eq,
         geom_segment=geom_segments(m, object_body),
         home_qpos=home,
@@ -279,6 +327,9 @@ def build_scene(
         home_tcp_quat=home_tcp_quat,
         reach_lo=np.tile(np.asarray(REACH_LO), (2, 1)),
         reach_hi=np.tile(np.asarray(REACH_HI), (2, 1)),
+        task_joint_names=tuple(m.joint(j).name for j in task_joints),
+        task_joint_qpos_adr=np.array([m.jnt_qposadr[j] for j in task_joints], dtype=np.int64),
+        task_joint_dof_adr=np.array([m.jnt_dofadr[j] for j in task_joints], dtype=np.int64),
     )
     return m, info
 

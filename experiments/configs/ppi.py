@@ -22,7 +22,7 @@ is missing, trains, checkpoints, then evaluates closed loop)::
     python -m experiments.train --config=experiments/configs/ppi.py:push_box,paper,continuous
 
 Expected results: ``lift_ball,cpu`` reaches the success rate reported in the
-README (target >= 50 %) from 48 demonstrations in about 15 minutes on 2 CPU
+README (target >= 50 %) from 64 demonstrations in about 15 minutes on 2 CPU
 cores. ``paper`` presets train 30k steps of batch 64 (about 300 epochs of 100
 demonstrations); at the 1,000 samples/s target of one H100 that is about
 half an hour, then 100 closed-loop episodes.
@@ -153,14 +153,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.demos.num_episodes = 64
         c.train.update(
             batch_size=32,
-            num_steps=1200,
+            num_steps=1600,
             learning_rate=1e-3,
             warmup_steps=100,
             log_every=50,
-            checkpoint_every=500,
+            checkpoint_every=400,
             val_batches=4,
         )
-        c.eval.update(num_episodes=24, replan_every=8)
+        c.eval.update(num_episodes=32, replan_every=8)
     else:
         # Closed-loop success at every checkpoint: keeps a best_success checkpoint.
         c.train.update(num_steps=30_000, checkpoint_every=2_000, eval_every=2_000)

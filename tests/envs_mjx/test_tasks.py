@@ -158,6 +158,17 @@ def test_expert_rollout(name):
     grasp = info["grasp"]  # (4, T, 2, n)
     if name == "push_box":
         assert not grasp.any()  # pushing with closed fingers never attaches the box
+    elif name == "put_item_in_drawer":
+        assert grasp[:, :, 0, 0].any(axis=1).all()  # the left hand carried the cube
+        named = 1 + info["instruction"][:, 0] % 3  # drawer object named by the instruction
+        assert grasp[np.arange(4), :, 1, named].any(axis=1).all()  # the right hand pulled it
+        assert not grasp[:, -1].any()  # and both let go
+    elif name == "handover_item_easy":
+        assert grasp[:, :, 1, 0].any(axis=1).all()  # the right hand carried the cube
+        assert grasp[:, -1, 0, 0].all() and not grasp[:, -1, 1, 0].any()  # only the left holds it
+    elif name == "sweep_to_dustpan":
+        assert grasp[:, -1, 1, 0].all() and grasp[:, -1, 0, 1].all()  # right: broom, left: pan
+        assert not grasp[..., 2:].any()  # the dirt is never grasped
     else:
         assert grasp[:, -1, :, env.tracked_object].all()  # both hands hold the lifted object
 
