@@ -267,7 +267,7 @@ def build_scene(
     arm_qpos = np.array([[m.jnt_qposadr[jid(j)] for j in arm.joints] for arm in arms])
     arm_dof = np.array([[m.jnt_dofadr[jid(j)] for j in arm.joints] for arm in arms])
     object_body = np.array([m.body(n).id for n in object_names], dtype=np.int64)
-    free = mujoco.mjtJoint.mjJNT_FREE
+    free = int(mujoco.mjtJoint.mjJNT_FREE)
     free_joints = []  # per object: its free joint id, or -1
     for b in object_body:
         joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] == b]

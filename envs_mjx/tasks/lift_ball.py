@@ -3,8 +3,8 @@
 Scene: one ball (radius ``ball_radius``) resting on the table at a random position around the
 (randomly offset) workspace centre. Success: the ball's lowest point is at least
 ``lift_height`` above the table top while both hands hold it (a grasp weld or a touch per
-hand), so a ball knocked or tossed upwards does not count. Grasps use the "contact" mode: a closed hand touching the
-ball is welded to it (RLBench-style attach for two-handed squeezes).
+hand), so a ball knocked or tossed upwards does not count. Grasps use the "contact" mode: a
+closed hand touching the ball is welded to it (RLBench-style attach for two-handed squeezes).
 
 Expert: both hands close, come down beside the ball with the palms' narrow side facing it,
 squeeze inwards until they press on it, lift, and hold.

@@ -115,7 +115,18 @@ def test_interface_shapes(name):
         jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((8,), jnp.float32))
 
 
-@pytest.mark.parametrize("name", TASKS)
+# The first three tasks run their expert in the default suite; the four later ones
+# (about 80 s of CPU compile each) only under `pytest -m slow`, to keep CI under 25
+# minutes. Their success rules and scenes have cheap tests of their own
+# (test_free_object_tasks.py, test_articulated_tasks.py).
+FAST_EXPERT_TASKS = ("lift_ball", "push_box", "lift_tray")
+EXPERT_CASES = [
+    name if name in FAST_EXPERT_TASKS else pytest.param(name, marks=pytest.mark.slow)
+    for name in TASKS
+]
+
+
+@pytest.mark.parametrize("name", EXPERT_CASES)
 def test_expert_rollout(name):
     """jit(reset + step) on 4 seeds: shapes, finiteness, no success at reset, expert succeeds."""
     env = registry.load(name)
