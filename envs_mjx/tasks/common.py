@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import ml_collections
+import mujoco
 
 from envs_mjx import scene
 
@@ -72,6 +73,32 @@ def arm_pose(pos: jax.Array, quat: jax.Array, openness) -> jax.Array:
     """(8,) [xyz, quat xyzw, open] from parts."""
     return jnp.concatenate(
         [jnp.asarray(pos, jnp.float32), quat, jnp.reshape(jnp.asarray(openness, jnp.float32), (1,))]
+    )
+
+
+def quat_xyzw_to_matrix(quat_xyzw: jax.Array) -> jax.Array:
+    """(3, 3) rotation matrix of a unit xyzw quaternion (4,)."""
+    x, y, z, w = quat_xyzw
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def add_box(body, name, pos, half, rgba, contype, conaffinity, **kw) -> None:
+    """Adds a box geom (half sizes ``half``) to an ``MjSpec`` body; ``kw`` go to ``add_geom``."""
+    body.add_geom(
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=list(pos),
+        size=list(half),
+        rgba=list(rgba),
+        contype=contype,
+        conaffinity=conaffinity,
+        **kw,
     )
 
 

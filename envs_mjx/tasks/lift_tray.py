@@ -55,19 +55,6 @@ def default_config() -> ml_collections.ConfigDict:
     return c
 
 
-def _box(body, name, pos, half, rgba, contype, conaffinity, **kw):
-    body.add_geom(
-        name=name,
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        pos=list(pos),
-        size=list(half),
-        rgba=list(rgba),
-        contype=contype,
-        conaffinity=conaffinity,
-        **kw,
-    )
-
-
 def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[str]:
     bits = robot.BITS
     px, py, pz = config.plate_half
@@ -76,7 +63,7 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
     wood = (0.55, 0.75, 0.35, 1.0)
     # The body frame sits on the plate's bottom face; masses are set per geom so the tray's
     # centre of mass is the plate's.
-    _box(
+    common.add_box(
         tray, "plate", (0, 0, pz), (px, py, pz), wood, TRAY_BIT, bits.support, mass=config.tray_mass
     )
     rim_h = config.rim_height / 2
@@ -88,12 +75,12 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
         ("rim_left", (0, iy, z_rim), (px, 0.004, rim_h)),
         ("rim_right", (0, -iy, z_rim), (px, 0.004, rim_h)),
     ):
-        _box(tray, name, pos, half, wood, TRAY_BIT, 0, mass=0.01)
+        common.add_box(tray, name, pos, half, wood, TRAY_BIT, 0, mass=0.01)
     hx, hy, hz = config.handle_half
     post_half = (0.006, 0.006, (config.handle_z - hz - 2 * pz) / 2)
     for side, sign in (("left", 1.0), ("right", -1.0)):
         y = sign * config.handle_y
-        _box(
+        common.add_box(
             tray,
             f"handle_{side}",
             (0, y, config.handle_z),
@@ -105,7 +92,7 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
             friction=[1.5, 0.005, 0.0001],
         )
         for px_post in (-hx + 0.006, hx - 0.006):  # posts carrying the bar (visual only)
-            _box(
+            common.add_box(
                 tray,
                 f"post_{side}_{px_post > 0:d}",
                 (px_post, y, 2 * pz + post_half[2]),
@@ -120,7 +107,7 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
         name=ITEM, pos=[*scene.WORKSPACE_CENTER, scene.TABLE_TOP_Z + 0.1]
     )
     item.add_freejoint(name=f"{ITEM}_joint")
-    _box(
+    common.add_box(
         item,
         f"{ITEM}_geom",
         (0, 0, 0),

@@ -60,18 +60,10 @@ def default_config() -> ml_collections.ConfigDict:
 
 
 def _box(body, name, pos, half, rgba, mass, **kw):
-    body.add_geom(
-        name=name,
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        pos=list(pos),
-        size=list(half),
-        rgba=list(rgba),
-        mass=mass,
-        contype=robot.BITS.obj,
-        conaffinity=robot.BITS.object_affinity,
-        friction=[1.0, 0.005, 0.0001],
-        **kw,
-    )
+    common.add_box(
+        body, name, pos, half, rgba, robot.BITS.obj, robot.BITS.object_affinity, mass=mass,
+        friction=[1.0, 0.005, 0.0001], **kw,
+    )  # fmt: skip
 
 
 def hinge_pos(config: ml_collections.ConfigDict) -> tuple[float, float, float]:
@@ -114,18 +106,6 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
     return common.free_joint_qpos(pos, common.yaw_quat_wxyz(laptop_yaw))[None], {}
 
 
-def _rotation(quat_xyzw: jax.Array) -> jax.Array:
-    """(3, 3) rotation matrix of an xyzw quaternion."""
-    x, y, z, w = quat_xyzw
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def lid_corners(config, laptop_pose: jax.Array, angle: jax.Array) -> jax.Array:
     """World positions (8, 3) of the lid box's corners.
 
@@ -139,7 +119,7 @@ def lid_corners(config, laptop_pose: jax.Array, angle: jax.Array) -> jax.Array:
     c, s = jnp.cos(angle), jnp.sin(angle)
     hinge_rot = jnp.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about the lid's y
     in_base = jnp.asarray(hinge_pos(config)) + local @ hinge_rot.T
-    return laptop_pose[:3] + in_base @ _rotation(laptop_pose[3:7]).T
+    return laptop_pose[:3] + in_base @ common.quat_xyzw_to_matrix(laptop_pose[3:7]).T
 
 
 def _hinge_angle(si, data) -> jax.Array:

@@ -91,19 +91,6 @@ def default_config() -> ml_collections.ConfigDict:
     return c
 
 
-def _box(body, name, pos, half, rgba, contype, conaffinity, **kw):
-    body.add_geom(
-        name=name,
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        pos=list(pos),
-        size=list(half),
-        rgba=list(rgba),
-        contype=contype,
-        conaffinity=conaffinity,
-        **kw,
-    )
-
-
 def drawer_geometry(config: ml_collections.ConfigDict) -> dict:
     """Static drawer dimensions (m) in the drawer body frame (origin: bottom face centre).
 
@@ -156,7 +143,7 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
         ("side_right", (0, -dy + wall / 2, height / 2), (dx, wall / 2, height / 2), CABINET_BIT),
         ("back", (dx - wall / 2, 0, height / 2), (wall / 2, dy - wall, height / 2 - plate), 0),
     ):
-        _box(cab, f"{CABINET}_{name}", pos, half, wood, contype, 0)
+        common.add_box(cab, f"{CABINET}_{name}", pos, half, wood, contype, 0)
     g = drawer_geometry(config)
     hx, hy, hz = g["half"]
     wall_h = config.drawer_wall_height
@@ -182,8 +169,8 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
             ("left", (0, hy - WALL / 2, inner_z), (hx, WALL / 2, (wall_h - WALL) / 2)),
             ("right", (0, -hy + WALL / 2, inner_z), (hx, WALL / 2, (wall_h - WALL) / 2)),
         ):
-            _box(drawer, f"{name}_{part}", ppos, half, panel, CABINET_BIT, 0, mass=m)
-        _box(
+            common.add_box(drawer, f"{name}_{part}", ppos, half, panel, CABINET_BIT, 0, mass=m)
+        common.add_box(
             drawer,
             f"{name}_handle",
             g["handle"],
@@ -197,7 +184,7 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
     h = config.cube_half
     cube = spec.worldbody.add_body(name=CUBE, pos=[*scene.WORKSPACE_CENTER, scene.TABLE_TOP_Z + h])
     cube.add_freejoint(name=f"{CUBE}_joint")
-    _box(
+    common.add_box(
         cube,
         f"{CUBE}_geom",
         (0, 0, 0),
@@ -252,22 +239,10 @@ def variation(instruction: jax.Array) -> jax.Array:
     return instruction % len(VARIATIONS)
 
 
-def _rotation(quat_xyzw: jax.Array) -> jax.Array:
-    """(3, 3) rotation matrix of an xyzw quaternion."""
-    x, y, z, w = quat_xyzw
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def in_drawer(config, drawer_pose: jax.Array, point: jax.Array) -> jax.Array:
     """True when ``point`` (3,) lies inside the interior of the drawer at ``drawer_pose`` (7,)."""
     g = drawer_geometry(config)
-    local = _rotation(drawer_pose[3:7]).T @ (point - drawer_pose[:3])
+    local = common.quat_xyzw_to_matrix(drawer_pose[3:7]).T @ (point - drawer_pose[:3])
     return jnp.all((local >= g["inner_lo"]) & (local <= g["inner_hi"]))
 
 
@@ -294,7 +269,7 @@ def expert(config, si, state) -> jax.Array:
     poses = info["object_pose"]
     v = variation(info["instruction"])
     drawer = poses[1 + v]
-    rot = _rotation(drawer[3:7])
+    rot = common.quat_xyzw_to_matrix(drawer[3:7])
     g = drawer_geometry(config)
     out = rot[:, 0] * jnp.array([-1.0, -1.0, 0.0])  # pulling direction (cabinet -x), level
     up = jnp.array([0.0, 0.0, 1.0])

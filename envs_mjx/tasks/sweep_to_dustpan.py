@@ -104,18 +104,10 @@ def default_config() -> ml_collections.ConfigDict:
 
 
 def _box(body, name, pos, half, rgba, contype, conaffinity, mass, friction=1.0, **kw):
-    body.add_geom(
-        name=name,
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        pos=list(pos),
-        size=list(half),
-        rgba=list(rgba),
-        contype=contype,
-        conaffinity=conaffinity,
-        mass=mass,
-        friction=[friction, 0.005, 0.0001],
-        **kw,
-    )
+    common.add_box(
+        body, name, pos, half, rgba, contype, conaffinity, mass=mass,
+        friction=[friction, 0.005, 0.0001], **kw,
+    )  # fmt: skip
 
 
 def broom_grasp_z(config) -> float:
@@ -242,25 +234,15 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
     return jnp.stack([broom, pan, *dirt]), {"workspace_yaw": yaw}
 
 
-def _rotation(quat_xyzw: jax.Array) -> jax.Array:
-    """(3, 3) rotation matrix of an xyzw quaternion."""
-    x, y, z, w = quat_xyzw
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def inside_pan(config, pan_pose: jax.Array, points: jax.Array) -> jax.Array:
     """(k,) bool: which of ``points`` (k, 3) lie in the dustpan's interior volume.
 
     Args:
       pan_pose: (7,) dustpan pose [xyz, quat xyzw] (frame at the plate's bottom centre).
     """
-    local = (points - pan_pose[:3]) @ _rotation(pan_pose[3:7])  # R^T (p - o), row-wise
+    local = (points - pan_pose[:3]) @ common.quat_xyzw_to_matrix(
+        pan_pose[3:7]
+    )  # R^T (p - o), row-wise
     px, py = config.pan_half
     w, r = config.pan_wall_thickness, config.dirt_radius
     in_x = (local[:, 0] >= -px + r) & (local[:, 0] <= px - w)
