@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs_mjx import camera, robot, scene
+from envs_mjx import camera, robot, scene, variants
 
 # Contacts closer than this count as touching (m); MJX keeps every candidate pair with its
 # signed distance, so "in contact" is a threshold on that distance.
@@ -78,6 +78,8 @@ class TaskDef(NamedTuple):
         slide joints at reset (``SceneInfo.task_joint_names``: drawer slides, a lid hinge);
         ``info`` holds init's extra_info, so randomness comes from init's key. Joints it
         does not name start at their reference position (qpos0).
+      size_keys: config keys holding the size of the tracked object (floats or float
+        tuples), scaled by the ``unseen_size`` variant (`envs_mjx.variants`).
     """
 
     name: str
@@ -90,6 +92,7 @@ class TaskDef(NamedTuple):
     tracked_object: int = 0
     mocap: Callable | None = None
     joint_qpos: Callable | None = None
+    size_keys: tuple[str, ...] = ()
 
 
 def common_config() -> ml_collections.ConfigDict:
@@ -112,6 +115,8 @@ def common_config() -> ml_collections.ConfigDict:
     # Random workspace yaw (rad, uniform in +-) and xy offset (m, uniform in +-) of the layout.
     c.workspace_yaw = float(np.pi / 16)
     c.workspace_offset = 0.03
+    # Generalisation variant (envs_mjx.variants): unseen object, lighting, distractors.
+    c.variant = variants.DEFAULT
     return c
 
 
@@ -401,18 +406,36 @@ def _check_config(config: ml_collections.ConfigDict) -> int:
 
 def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
     """Compiles the scene of ``task`` and returns its env (see the module docstring)."""
-    config = ml_collections.ConfigDict(config)
+    variant = variants.get(config.get("variant", variants.DEFAULT))
+    config = variants.scaled_config(config, task.size_keys, variant)
     config.lock()
     substeps = _check_config(config)
+
+    def add_objects(spec):
+        names = task.add_objects(spec, config)
+        variants.add_distractors(spec, variant.num_distractors)
+        return names
+
     mj_model, si = scene.build_scene(
-        lambda spec: task.add_objects(spec, config),
+        add_objects,
         timestep=config.physics_dt,
         solver_iterations=config.solver_iterations,
         ls_iterations=config.ls_iterations,
     )
+    if variant.object_rgb is not None:
+        variants.recolor(mj_model, si.geom_segment, 3 + task.tracked_object, variant.object_rgb)
     mjx_model = mjx.put_model(mj_model)
     roles = geom_roles(mj_model, si)
-    task_mocap_ids = np.setdiff1d(np.arange(mj_model.nmocap), si.mocap_id)
+    distractor_ids = np.array(
+        [
+            mj_model.body_mocapid[mj_model.body(f"{variants.DISTRACTOR_PREFIX}{i}").id]
+            for i in range(variant.num_distractors)
+        ],
+        dtype=np.int64,
+    )
+    task_mocap_ids = np.setdiff1d(
+        np.arange(mj_model.nmocap), np.concatenate([si.mocap_id, distractor_ids])
+    )
     carriers = mocap_parents(mj_model)
     if task_mocap_ids.size and task.mocap is None:
         raise ValueError(f"task {task.name!r} adds mocap bodies but defines no mocap placement")
@@ -424,6 +447,9 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
     crop_lo, crop_hi = tuple(config.crop_lo), tuple(config.crop_hi)
 
     def observe(data: mjx.Data, key: jax.Array) -> dict:
+        light = {}
+        if variant.brightness != 1.0 or variant.flicker is not None:
+            light["brightness"] = variants.brightness(variant, jax.random.fold_in(key, 1))
         cloud = camera.point_cloud(
             mjx_model,
             data,
@@ -434,6 +460,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
             crop_lo=crop_lo,
             crop_hi=crop_hi,
             geom_segment=si.geom_segment,
+            **light,
         )
         return {
             "points": cloud["points"],
@@ -485,6 +512,13 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
             pos, quat = task.mocap(config, extra)
             mocap_pos = mocap_pos.at[task_mocap_ids].set(pos)
             mocap_quat = mocap_quat.at[task_mocap_ids].set(quat)
+        if distractor_ids.size:
+            # A key of its own (not a 5th split) keeps the other variants' draws unchanged.
+            pos, quat = variants.distractor_poses(
+                jax.random.fold_in(key, 0xD157), variant.num_distractors
+            )
+            mocap_pos = mocap_pos.at[distractor_ids].set(pos)
+            mocap_quat = mocap_quat.at[distractor_ids].set(quat)
         data = mjx.make_data(mjx_model).replace(
             qpos=qpos,
             mocap_pos=mocap_pos,

@@ -195,4 +195,5 @@ TASK = base.TaskDef(
     success=success,
     expert=expert,
     tracked_object=0,
+    size_keys=("cube_half",),
 )

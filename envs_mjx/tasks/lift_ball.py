@@ -123,4 +123,5 @@ TASK = base.TaskDef(
     success=success,
     expert=expert,
     tracked_object=0,
+    size_keys=("ball_radius",),
 )

@@ -198,4 +198,5 @@ TASK = base.TaskDef(
     success=success,
     expert=expert,
     tracked_object=0,
+    size_keys=("plate_half", "inner_half_y", "rim_height", "handle_y", "handle_half", "handle_z"),
 )

@@ -175,4 +175,5 @@ TASK = base.TaskDef(
     success=success,
     expert=expert,
     tracked_object=0,
+    size_keys=("base_half", "lid_half"),
 )

@@ -188,5 +188,6 @@ TASK = base.TaskDef(
     success=success,
     expert=expert,
     tracked_object=0,
+    size_keys=("box_half",),
     mocap=mocap,
 )

@@ -356,6 +356,7 @@ TASK = base.TaskDef(
     success=success,
     expert=expert,
     tracked_object=0,
+    size_keys=("cube_half",),
     mocap=mocap,
     joint_qpos=joint_qpos,
 )

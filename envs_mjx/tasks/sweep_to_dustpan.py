@@ -386,4 +386,5 @@ TASK = base.TaskDef(
     success=success,
     expert=expert,
     tracked_object=0,
+    size_keys=("broom_head_half", "broom_handle_half"),
 )
