@@ -41,12 +41,13 @@ CASES = {
 CPU_DEFAULT = {"cpu_ddim10": (1, 64), "simple_ddim5": (1,)}
 
 
-def bench_case(name, batches, repeats, dtype):
+def bench_case(name, batches, repeats, dtype, fps="xla"):
     preset, sampler, steps, default_batches = CASES[name]
     cfg = presets.model_config(preset)
     cfg.dtype = dtype
     if dtype == "bfloat16" and jax.default_backend() == "gpu":
         cfg.attention_implementation = "cudnn"
+    cfg.fps_implementation = fps
     nrm = policy_lib.default_normalizer(cfg)
     pol = policy_lib.make_policy(cfg, nrm)
     rows = []
@@ -104,6 +105,12 @@ def main(argv=None):
     ap.add_argument("--batches", default=None, help="comma list overriding each case's batches")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    ap.add_argument(
+        "--fps",
+        default="xla",
+        choices=["xla", "pallas", "auto"],
+        help="farthest point sampling implementation (model.fps_implementation)",
+    )
     ap.add_argument("--out", default="bench_inference.json")
     args = ap.parse_args(argv)
     backend = jax.default_backend()
@@ -122,11 +129,11 @@ def main(argv=None):
     batches = tuple(int(b) for b in args.batches.split(",")) if args.batches else None
     device = jax.devices()[0]
     machine = f"{device.device_kind} ({backend}), {platform.processor() or platform.machine()}"
-    print(f"# machine: {machine}; jax {jax.__version__}; dtype {args.dtype}")
+    print(f"# machine: {machine}; jax {jax.__version__}; dtype {args.dtype}; fps {args.fps}")
     print(" | ".join(HEADER))
     rows = []
     for c in cases:
-        rows += bench_case(c, batches or per_case.get(c), args.repeats, args.dtype)
+        rows += bench_case(c, batches or per_case.get(c), args.repeats, args.dtype, args.fps)
     result = dict(machine=machine, jax=jax.__version__, dtype=args.dtype, rows=rows)
     with open(args.out, "w") as f:
         json.dump(result, f, indent=2)

@@ -137,6 +137,7 @@ def farthest_point_sample(
     key: jax.Array | None = None,
     valid: jnp.ndarray | None = None,
     unroll: int = 8,
+    implementation: str = "xla",
 ) -> jnp.ndarray:
     """Farthest point sampling.
 
@@ -162,6 +163,9 @@ def farthest_point_sample(
         any value). On a GPU each trip pays a loop-condition round trip, so
         unrolling cuts the overhead of the 3072-step loop of the paper preset
         (``experiments/bench_fps.py`` measures it).
+      implementation: ``"xla"`` (this loop), ``"pallas"`` (the whole loop in one GPU
+        kernel per cloud, `ppi_jax.fps_pallas`; interpreted off GPU, slowly) or
+        ``"auto"`` (pallas on a GPU, else xla). Same indices (tests).
     Returns:
       (B, num_samples) int32 indices into axis 1 of ``xyz``.
     """
@@ -180,6 +184,16 @@ def farthest_point_sample(
     else:
         keys = jax.random.split(key, batch)
         start = jax.vmap(lambda k, v: sample_valid(k, v, 1)[0])(keys, valid)
+
+    if implementation not in ("xla", "pallas", "auto"):
+        raise ValueError(
+            f"implementation must be 'xla', 'pallas' or 'auto', got {implementation!r}"
+        )
+    on_gpu = jax.default_backend() == "gpu"
+    if implementation == "pallas" or (implementation == "auto" and on_gpu):
+        from ppi_jax.fps_pallas import farthest_point_sample_pallas
+
+        return farthest_point_sample_pallas(xyz, num_samples, start, valid, interpret=not on_gpu)
 
     # Sentinels below any real distance (>= 0): chosen points score -1, invalid
     # ones -2, so argmax prefers unchosen valid > chosen valid > invalid, and

@@ -164,6 +164,7 @@ class SetAbstraction(nn.Module):
     num_groups: int = 8
     remat: bool = False
     query_chunk_size: int | None = None
+    fps_implementation: str = "xla"  # pointcloud.farthest_point_sample(implementation=...)
     dtype: Any = None
 
     @nn.compact
@@ -192,7 +193,9 @@ class SetAbstraction(nn.Module):
                 f"features: expected shape {tuple(xyz.shape[:2])} + (C,), "
                 f"got {tuple(features.shape)}"
             )
-        centroid_idx = farthest_point_sample(xyz, self.num_centroids, valid=valid)
+        centroid_idx = farthest_point_sample(
+            xyz, self.num_centroids, valid=valid, implementation=self.fps_implementation
+        )
         new_xyz = gather_points(xyz, centroid_idx)
         neighbour_idx = ball_query(
             xyz,
@@ -242,6 +245,7 @@ class PointNet2Encoder(nn.Module):
     num_groups: int = 8
     remat: bool = False
     query_chunk_size: int | None = None
+    fps_implementation: str = "xla"  # pointcloud.farthest_point_sample(implementation=...)
     dtype: Any = None
 
     @nn.compact
@@ -264,6 +268,7 @@ class PointNet2Encoder(nn.Module):
                 num_groups=self.num_groups,
                 remat=self.remat,
                 query_chunk_size=self.query_chunk_size,
+                fps_implementation=self.fps_implementation,
                 dtype=self.dtype,
                 name=f"sa_{k}",
             )(xyz, features, valid if k == 0 else None)

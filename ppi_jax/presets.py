@@ -58,6 +58,9 @@ def _base() -> ml_collections.ConfigDict:
     c.dtype = "float32"  # compute dtype of dense/attention layers: float32 | bfloat16
     # jax.nn.dot_product_attention kernel: "" (XLA), "cudnn" (fused; GPU, bfloat16 only).
     c.attention_implementation = ""
+    # Farthest point sampling: "xla" (a loop of small kernels), "pallas" (one GPU kernel per
+    # cloud, ppi_jax.fps_pallas) or "auto" (pallas on a GPU, else xla); same indices.
+    c.fps_implementation = "xla"
     c.diffusion = ml_collections.ConfigDict(
         dict(
             num_train_steps=1000,
@@ -155,6 +158,10 @@ def validate(cfg) -> None:
         )
     if cfg.get("attention_implementation", "") == "cudnn" and cfg.dtype != "bfloat16":
         raise ValueError("model.attention_implementation='cudnn' needs model.dtype='bfloat16'")
+    if cfg.get("fps_implementation", "xla") not in ("xla", "pallas", "auto"):
+        raise ValueError(
+            f"model.fps_implementation={cfg.fps_implementation!r}; valid: xla, pallas, auto"
+        )
     if cfg.dtype not in ("float32", "bfloat16"):
         raise ValueError(f"model.dtype={cfg.dtype!r}; valid: float32, bfloat16")
     d = cfg.diffusion

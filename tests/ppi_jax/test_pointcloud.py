@@ -167,6 +167,31 @@ def test_fps_respects_valid_and_duplicates_only_when_exhausted():
     assert np.all((np.asarray(none_valid) >= 0) & (np.asarray(none_valid) < 24))
 
 
+def test_fps_pallas_kernel_matches_reference_and_xla():
+    # The GPU kernel (ppi_jax.fps_pallas) through the Pallas interpreter on CPU: same
+    # indices as the brute-force reference and the XLA loop, with and without a valid
+    # mask, sizes that are not powers of two (padding), ties on a grid, and exhaustion.
+    xyz = random_cloud(11, 2, 37)
+    valid = np.ones((2, 37), bool)
+    valid[0, :4] = False
+    valid[1, 9:] = False  # 9 valid points, 12 samples
+    grid = np.stack(np.meshgrid(*[np.arange(3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    grid = grid[np.random.default_rng(2).permutation(27)].astype(np.float32)[None]
+    cases = [(xyz, None, 12), (xyz, valid, 12), (grid, None, 27)]
+    for cloud, mask, m in cases:
+        kw = {} if mask is None else {"valid": jnp.asarray(mask)}
+        got = np.asarray(
+            pc.farthest_point_sample(jnp.asarray(cloud), m, implementation="pallas", **kw)
+        )
+        np.testing.assert_array_equal(got, pc.farthest_point_sample(jnp.asarray(cloud), m, **kw))
+        for b in range(cloud.shape[0]):
+            ok = np.ones(cloud.shape[1], bool) if mask is None else mask[b]
+            assert got[b].tolist() == fps_ref(cloud[b], m, int(got[b, 0]), ok)
+    assert set(got[0].tolist()) == set(range(27))
+    with pytest.raises(ValueError, match="implementation must be"):
+        pc.farthest_point_sample(jnp.asarray(xyz), 4, implementation="cuda")
+
+
 def test_fps_vmap_over_extra_axis():
     xyz = jnp.asarray(random_cloud(7, 4, 16).reshape(2, 2, 16, 3))
     out = jax.jit(jax.vmap(lambda x: pc.farthest_point_sample(x, 5)))(xyz)
