@@ -29,6 +29,14 @@ expert through the same harness and needs no checkpoint: it must reproduce the
 expert's measured success (README), a check that harness and experts agree.
 A variant other than ``default`` is the env config override ``variant=<name>``.
 ``experiments/train.py`` evaluates through :func:`evaluate_policy` as well.
+
+``--videos K`` also writes the first K episodes of every task and variant to
+``OUT/videos/<task>[-<variant>]_<i>.gif`` (``--video_format mp4`` needs
+``imageio-ffmpeg``), seen from ``--video_camera`` at ``--video_size``, with the
+policy's predicted pointflow and keyposes drawn on the frames they acted on (none
+for the expert). The rollout then also logs every state's geom poses
+(:func:`recording_step_log`), and the frames are ray-cast after it
+(``envs_mjx.video``); logging is output only, so the scores are unchanged.
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from envs_mjx import metrics as env_metrics
+from envs_mjx import video
 from envs_mjx.rollout import episode_keys, expert_policy, rollout_episodes
 from ppi_jax import evaluation
 
@@ -53,6 +62,7 @@ DEFAULT_VARIANT = "default"
 DEFAULT_BATCH_SIZE = 32  # CPU rollouts stay <= 64 (README, known issues)
 DEFAULT_REPLAN_EVERY = 10
 DEFAULT_SETTLE_STEPS = 10
+DEFAULT_VIDEO_SIZE = (video.DEFAULT_WIDTH, video.DEFAULT_HEIGHT)
 
 
 # ---------------------------------------------------------------- envs and policies
@@ -174,6 +184,64 @@ def interface_predictions(carry) -> dict | None:
     }
 
 
+def recording_step_log(state, action, next_state) -> dict:
+    """``ground_truth_step`` plus, under ``"video"``, the geom poses a frame is rendered from
+    (``envs_mjx.video.recording_step``): the step log of evaluations that write videos."""
+    return {
+        **env_metrics.ground_truth_step(state, action, next_state),
+        "video": video.recording_step(state, action, next_state),
+    }
+
+
+def episode_recordings(result: dict, count: int) -> list[dict]:
+    """What a video needs of the first ``count`` episodes of a rollout batch (host arrays).
+
+    ``result``: ``rollout_episodes(..., step_log=recording_step_log, carry_log=True)``.
+    Each recording has ``geom_xpos (T, G, 3)``, ``geom_xmat (T, G, 3, 3)``, the env steps
+    of the policy calls ``call_steps (P,)`` and their predictions ``pointflow (P, K, Nq, 3)``
+    and ``keyposes (P, 2, K, 8)`` (None when the policy predicts none, as the expert).
+    """
+    poses, calls = result["step_log"]["video"], result["carry_log"]
+    preds = interface_predictions(calls["carry"]) or {}
+    recordings = []
+    for i in range(count):
+        recordings.append({
+            "geom_xpos": np.asarray(poses["geom_xpos"][i]),
+            "geom_xmat": np.asarray(poses["geom_xmat"][i]),
+            "call_steps": np.asarray(calls["step"][i]),
+            **{name: None if preds.get(name) is None else preds[name][i]
+               for name in ("pointflow", "keyposes")},
+        })  # fmt: skip
+    return recordings
+
+
+def write_videos(
+    env,
+    recordings: list[dict],
+    paths: list[str],
+    *,
+    camera_name: str = "front",
+    size: tuple[int, int] = DEFAULT_VIDEO_SIZE,
+    log=print,
+) -> list[str]:
+    """Renders recordings (:func:`episode_recordings`) with their overlays to ``paths``.
+
+    ``size``: (width, height) of the frames; one frame per env step, played in real time
+    (``1 / env.control_dt`` frames per second).
+    """
+    spec = video.video_camera(env.cameras, camera_name, *size)
+    render = video.make_renderer(env.mjx_model, spec)
+    for i, (recording, path) in enumerate(zip(recordings, paths, strict=True)):
+        frames = render(recording["geom_xpos"], recording["geom_xmat"])
+        frames = video.overlay_episode(
+            frames, spec, recording["call_steps"], pointflow=recording["pointflow"],
+            keyposes=recording["keyposes"],
+        )  # fmt: skip
+        video.write_video(path, frames, fps=1.0 / env.control_dt)
+        log(f"  video {i + 1}/{len(paths)}: {len(frames)} frames -> {path}")
+    return paths
+
+
 def score_episodes(
     result: dict,
     *,
@@ -230,6 +298,7 @@ def evaluate_policy(
     rule: evaluation.KeyframeRule = evaluation.DEFAULT_RULE,
     progress: bool = False,
     desc: str | None = None,
+    record: int = 0,
 ) -> dict:
     """Rolls out ``num_episodes`` episodes in batches and scores them.
 
@@ -242,10 +311,13 @@ def evaluate_policy(
       settle_steps, rule: the scored segment and the keyframe rule of the
         interface metrics (``ppi_jax.evaluation``).
       progress: show a tqdm bar over batches.
+      record: keep :func:`episode_recordings` of the first ``record`` episodes (every
+        batch then logs geom poses too, :func:`recording_step_log`: one program).
     Returns:
       ``episodes``: (num_episodes,) arrays of :func:`score_episodes`;
       ``summary``: ``evaluation.summarize_episodes`` of them;
-      ``wall_s``, ``first_batch_s`` (includes the compilation) and ``batch_size``.
+      ``wall_s``, ``first_batch_s`` (includes the compilation) and ``batch_size``;
+      ``recordings``: a list of min(record, num_episodes) recordings (when record > 0).
     """
     for name, value in (("num_episodes", num_episodes), ("max_steps", max_steps),
                         ("replan_every", replan_every)):  # fmt: skip
@@ -254,8 +326,11 @@ def evaluate_policy(
     batch_size = min(int(batch_size or DEFAULT_BATCH_SIZE), num_episodes)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if isinstance(record, bool) or not isinstance(record, int) or record < 0:
+        raise ValueError(f"record must be an int >= 0, got {record!r}")
+    step_log = recording_step_log if record else env_metrics.ground_truth_step
     key = jax.random.PRNGKey(seed)
-    parts, successes = [], 0
+    parts, successes, recordings = [], 0, []
     start = time.perf_counter()
     first_batch_s = None
     num_batches = math.ceil(num_episodes / batch_size)
@@ -265,10 +340,12 @@ def evaluate_policy(
         keys = episode_keys(key, batch_size, first)
         result = rollout_episodes(
             env, policy, params, keys, max_steps, replan_every,
-            step_log=env_metrics.ground_truth_step, carry_log=True,
+            step_log=step_log, carry_log=True,
         )  # fmt: skip
         keep = min(batch_size, num_episodes - first)
         result = jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], jax.device_get(result))
+        if len(recordings) < record:
+            recordings += episode_recordings(result, min(keep, record - len(recordings)))
         part = score_episodes(
             result, max_steps=max_steps, tracked_object=int(env.tracked_object),
             settle_steps=settle_steps, rule=rule,
@@ -280,13 +357,16 @@ def evaluate_policy(
         bar.set_postfix(success=f"{successes}/{first + keep}")
     bar.close()
     episodes = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
-    return {
+    out = {
         "episodes": episodes,
         "summary": evaluation.summarize_episodes(episodes),
         "wall_s": time.perf_counter() - start,
         "first_batch_s": first_batch_s,
         "batch_size": batch_size,
     }
+    if record:
+        out["recordings"] = recordings
+    return out
 
 
 # ------------------------------------------------------------------------ reports
@@ -307,6 +387,12 @@ def _jsonable(value):
 
 def report_name(task: str, variant: str) -> str:
     return task if variant == DEFAULT_VARIANT else f"{task}-{variant}"
+
+
+def video_paths(out_dir: str, task: str, variant: str, count: int, video_format: str) -> list:
+    """``out_dir/videos/<task>[-<variant>]_<i>.<video_format>`` for ``i < count``."""
+    name = report_name(task, variant)
+    return [os.path.join(out_dir, "videos", f"{name}_{i}.{video_format}") for i in range(count)]
 
 
 def write_report(out_dir: str, task: str, variant: str, report: dict) -> str:
@@ -396,7 +482,33 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--which", default=None, help="checkpoint: best | latest | a step")
     parser.add_argument("--out", default="", help="results go to OUT/eval (default: workdir)")
     parser.add_argument("--no_progress", action="store_true", help="hide the progress bar")
+    parser.add_argument(
+        "--videos",
+        type=int,
+        default=0,
+        help="write videos of the first K episodes per task/variant to OUT/videos",
+    )
+    parser.add_argument(
+        "--video_format",
+        choices=video.VIDEO_FORMATS,
+        default="gif",
+        help="gif, or mp4 (needs imageio-ffmpeg)",
+    )
+    parser.add_argument("--video_camera", default="front", help="the env camera to film from")
+    parser.add_argument(
+        "--video_size",
+        default="{}x{}".format(*DEFAULT_VIDEO_SIZE),
+        help="video frame size WIDTHxHEIGHT in pixels",
+    )
     return parser
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"160x120"`` -> (160, 120); ValueError unless two positive ints."""
+    parts = str(text).lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise ValueError(f"--video_size must be WIDTHxHEIGHT, e.g. 160x120; got {text!r}")
+    return int(parts[0]), int(parts[1])
 
 
 def _settings(args, run_config) -> dict:
@@ -436,10 +548,21 @@ def prepare(args) -> dict:
         raise ValueError("nowhere to write: pass --out or --workdir")
     if args.num_episodes < 1 or (args.batch_size is not None and args.batch_size < 1):
         raise ValueError("--num_episodes and --batch_size must be >= 1")
+    if args.videos < 0:
+        raise ValueError(f"--videos must be >= 0, got {args.videos}")
+    video_size = parse_size(args.video_size)
+    if args.videos:
+        video.check_video_path(f"episode.{args.video_format}")
     envs = [(task, variant, make_env(task, variant, run_config))
             for task in tasks for variant in args.variants]  # fmt: skip
+    if args.videos:
+        for task, _, env in envs:
+            try:
+                video.video_camera(getattr(env, "cameras", ()), args.video_camera, *video_size)
+            except ValueError as error:
+                raise ValueError(f"--video_camera: {task}: {error}") from None
     return {"run_config": run_config, "settings": _settings(args, run_config),
-            "out_dir": out_dir, "envs": envs}  # fmt: skip
+            "out_dir": out_dir, "envs": envs, "video_size": video_size}  # fmt: skip
 
 
 def run(args, prepared: dict | None = None, log=print) -> list[dict]:
@@ -461,7 +584,7 @@ def run(args, prepared: dict | None = None, log=print) -> list[dict]:
             env, policy, params, num_episodes=args.num_episodes, max_steps=max_steps,
             replan_every=s["replan_every"], seed=args.seed, batch_size=args.batch_size,
             settle_steps=s["settle_steps"], rule=s["rule"], progress=not args.no_progress,
-            desc=f"{task}/{variant}",
+            desc=f"{task}/{variant}", record=args.videos,
         )  # fmt: skip
         ppi = args.policy == "ppi"
         report = {
@@ -487,6 +610,15 @@ def run(args, prepared: dict | None = None, log=print) -> list[dict]:
         path = write_report(prepared["out_dir"], task, variant, report)
         log(f"{report_name(task, variant)}: {result['summary']['successes']}/"
             f"{args.num_episodes} successes in {result['wall_s']:.0f} s -> {path}")  # fmt: skip
+        if args.videos:
+            recordings = result["recordings"]
+            paths = video_paths(prepared["out_dir"], task, variant, len(recordings),
+                                args.video_format)  # fmt: skip
+            width, height = prepared["video_size"]
+            log(f"{report_name(task, variant)}: rendering {len(paths)} video(s), camera "
+                f"{args.video_camera}, {width}x{height}")  # fmt: skip
+            write_videos(env, recordings, paths, camera_name=args.video_camera,
+                         size=prepared["video_size"], log=log)  # fmt: skip
         reports.append(report)
     log(format_table(reports))
     return reports

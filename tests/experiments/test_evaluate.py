@@ -4,7 +4,8 @@ The PPI runs use a tiny policy directory written the way the trainer writes one
 (``config.json``, the policy spec, an Orbax checkpoint) with untrained weights:
 the harness is under test, not the policy. Its rollouts go through the pure-JAX
 toy env of tests/envs_mjx/test_rollout.py (``make_env`` is patched), so nothing
-compiles MJX physics except the lift_ball test marked slow.
+compiles MJX physics except the lift_ball test marked slow. The video tests film the toy
+env through a small MJX scene whose mocap bodies follow its hands and ball (kinematics only).
 """
 
 from __future__ import annotations
@@ -13,15 +14,21 @@ import json
 import os
 import sys
 
+import imageio.v3 as iio
 import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "envs_mjx"))
 from test_rollout import make_toy_env  # noqa: E402
 
 from envs_mjx import metrics as env_metrics  # noqa: E402
-from envs_mjx.rollout import episode_keys, expert_policy, rollout_episodes  # noqa: E402
+from envs_mjx import video  # noqa: E402
+from envs_mjx.camera import CameraSpec  # noqa: E402
+from envs_mjx.rollout import Policy, episode_keys, expert_policy, rollout_episodes  # noqa: E402
 from experiments import evaluate  # noqa: E402
 from experiments.configs import ppi  # noqa: E402
 from ppi_jax import checkpoint  # noqa: E402
@@ -205,6 +212,169 @@ def test_bad_flags_stop_before_any_rollout(flags, message, capsys):
 def test_workdir_without_config_is_refused(tmp_path, capsys):
     assert evaluate.main(["--workdir", str(tmp_path)]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------ videos
+FILMED_XML = """
+<mujoco>
+  <asset><material name="dummy"/></asset>
+  <worldbody>
+    <geom name="floor" type="plane" pos="0 0 -1" size="3 3 0.1" rgba="0.6 0.5 0.4 1"/>
+    <body name="ball" mocap="true"><geom type="sphere" size="0.1" rgba="0.9 0.2 0.2 1"/></body>
+    <body name="left" mocap="true"><geom type="box" size="0.06 0.06 0.06" rgba="0.2 0.3 0.9 1"/>
+    </body>
+    <body name="right" mocap="true"><geom type="box" size="0.06 0.06 0.06" rgba="0.2 0.8 0.3 1"/>
+    </body>
+    <body name="spare">  <!-- MJX kinematics needs a degree of freedom -->
+      <joint type="slide"/><inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+class FilmedToyEnv:
+    """The toy env in an MJX scene: ``state.data`` is an ``mjx.Data`` whose mocap bodies sit
+    at the ball and the hands (the toy's own data rides along in ``info["toy"]``)."""
+
+    def __init__(self, toy):
+        self.toy = toy
+        self.mj_model = mujoco.MjModel.from_xml_string(FILMED_XML)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self.cameras = (CameraSpec("front", (0.0, -3.5, 1.2), (0.0, 0.0, 0.0), fovy=50.0),)
+
+    def __getattr__(self, name):  # config, name, tracked_object, max_episode_steps, ...
+        if name == "toy":
+            raise AttributeError(name)
+        return getattr(self.toy, name)
+
+    def _filmed(self, state):
+        toy_data = state.data
+        pos = jnp.stack([toy_data["ball"], toy_data["hands"][0], toy_data["hands"][1]])
+        data = mjx.make_data(self.mjx_model).replace(mocap_pos=pos)
+        data = mjx.kinematics(self.mjx_model, data)
+        return state.replace(data=data, info={**state.info, "toy": toy_data})
+
+    def _toy(self, state):
+        return state.replace(data=state.info["toy"])
+
+    def reset(self, key):
+        return self._filmed(self.toy.reset(key))
+
+    def step(self, state, action):
+        return self._filmed(self.toy.step(self._toy(state), action))
+
+    def expert_plan(self, state):
+        return self.toy.expert_plan(self._toy(state))
+
+
+@pytest.fixture(scope="module")
+def filmed_env(toy_env):
+    return FilmedToyEnv(toy_env)
+
+
+def expert_flags(out, *extra):
+    return ["--policy", "expert", "--tasks", "lift_ball", "--num_episodes", "3",
+            "--batch_size", "2", "--seed", "3", "--out", str(out), "--no_progress",
+            *extra]  # fmt: skip
+
+
+def test_expert_cli_writes_videos_and_the_same_report(filmed_env, monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(evaluate, "make_env", lambda task, variant="default", run_config=None:
+                        filmed_env)  # fmt: skip
+    assert evaluate.main(expert_flags(tmp_path / "plain")) == 0
+    assert not (tmp_path / "plain" / "videos").exists()  # no video unless asked
+    flags = expert_flags(tmp_path / "filmed", "--videos", "2", "--video_size", "32x24")
+    assert evaluate.main(flags) == 0
+    assert "rendering 2 video(s), camera front, 32x24" in capsys.readouterr().out
+    plain, filmed = read_report(tmp_path / "plain"), read_report(tmp_path / "filmed")
+    for report in (plain, filmed):
+        report.pop("wall_s"), report.pop("first_batch_s")
+    assert filmed == plain  # recording is output only
+    videos = tmp_path / "filmed" / "videos"
+    assert sorted(p.name for p in videos.iterdir()) == ["lift_ball_0.gif", "lift_ball_1.gif"]
+    frames = iio.imread(videos / "lift_ball_0.gif", index=None, plugin="pillow")
+    # One frame per step, less the still ones Pillow merges (the hand stops after 4 steps).
+    assert frames.ndim == 4 and frames.shape[1:] == (24, 32, 3)
+    assert 4 <= frames.shape[0] <= EPISODE_STEPS
+    assert len({f.tobytes() for f in frames}) == frames.shape[0]
+    assert iio.immeta(videos / "lift_ball_0.gif", plugin="pillow")["duration"] == 100  # 10 Hz
+
+
+def predicting_expert(env) -> Policy:
+    """The expert with a carry shaped like the PPI adapter's: each call "predicts" a
+    pointflow (1, 4, 3) on the ball and keyposes (2, 1, 8) at the hands' current poses."""
+    expert = expert_policy(env)
+
+    def init(params, state, key):
+        return {"plan": expert.init(params, state, key), "query_points": jnp.zeros((4, 3)),
+                "pointflow": jnp.zeros((1, 4, 3)), "keyposes": jnp.zeros((2, 1, 8))}  # fmt: skip
+
+    def act(params, state, carry, key):
+        actions, plan = expert.act(params, state, carry["plan"], key)
+        ball = state.info["toy"]["ball"]
+        return actions, {**carry, "plan": plan, "pointflow": jnp.broadcast_to(ball, (1, 4, 3)),
+                         "keyposes": state.obs["proprio"][:, None]}  # fmt: skip
+
+    return Policy(init=init, act=act)
+
+
+def test_recordings_carry_the_first_episodes_and_their_predictions(filmed_env, monkeypatch):
+    steps = 6
+    out = evaluate.evaluate_policy(
+        filmed_env, predicting_expert(filmed_env), None, num_episodes=3, max_steps=steps,
+        replan_every=3, seed=1, batch_size=2, record=3,
+    )  # fmt: skip
+    recordings = out["recordings"]
+    assert len(recordings) == 3  # two from the first batch, one from the second
+    ngeom = filmed_env.mj_model.ngeom
+    keys = episode_keys(jax.random.PRNGKey(1), 3)
+    for i, rec in enumerate(recordings):
+        assert rec["geom_xpos"].shape == (steps, ngeom, 3)
+        assert rec["geom_xmat"].shape == (steps, ngeom, 3, 3)
+        np.testing.assert_array_equal(rec["call_steps"], [0, 3])
+        # Geom 1 is the ball, where the reset of episode i put it (episode key -> reset key).
+        ball = filmed_env.toy.reset(jax.random.split(keys[i], 3)[0]).data["ball"]
+        np.testing.assert_allclose(rec["geom_xpos"][:, 1], np.broadcast_to(ball, (steps, 3)),
+                                   atol=1e-6)  # fmt: skip
+        np.testing.assert_allclose(rec["pointflow"], np.broadcast_to(ball, (2, 1, 4, 3)),
+                                   atol=1e-6)  # fmt: skip
+        # Keyposes were the hands (geoms 2, 3) at the step of each call.
+        np.testing.assert_allclose(rec["keyposes"][:, :, 0, :3],
+                                   rec["geom_xpos"][rec["call_steps"], 2:4], atol=1e-6)  # fmt: skip
+
+    written = {}
+    monkeypatch.setattr(video, "write_video", lambda path, frames, fps: written.update(
+        {path: (np.array(frames), fps)}))  # fmt: skip
+    evaluate.write_videos(filmed_env, recordings[:1], ["v.gif"], size=(40, 30), log=lambda m: 0)
+    frames, fps = written["v.gif"]
+    assert frames.shape == (steps, 30, 40, 3) and fps == pytest.approx(10.0)
+    # Frame 0: the pointflow (first keyframe: yellow) on the ball; every frame: both arms'
+    # keypose discs (keyframe 0 colours of ARM_COLORS).
+    spec = video.video_camera(filmed_env.cameras, "front", 40, 30)
+    row, col = np.rint(video.to_pixels(spec, recordings[0]["geom_xpos"][0, 1][None])[0])
+    yellow = np.round(np.asarray(video.POINTFLOW_COLORS[0]) * 255)
+    np.testing.assert_array_equal(frames[0, int(row), int(col)], yellow)
+    for frame in frames:
+        for colours in video.ARM_COLORS:
+            assert np.all(frame == np.round(np.asarray(colours[0]) * 255), axis=-1).any()
+
+
+def test_bad_video_flags_stop_before_any_rollout(patched_env, filmed_env, monkeypatch, capsys):
+    # The plain toy env has no cameras.
+    assert evaluate.main(expert_flags("x", "--videos", "1")) == 2
+    assert "--video_camera: lift_ball: no camera 'front'" in capsys.readouterr().err
+    monkeypatch.setattr(evaluate, "make_env", lambda *a, **k: filmed_env)
+    assert evaluate.main(expert_flags("x", "--videos", "1", "--video_camera", "top")) == 2
+    assert "this env's cameras: front" in capsys.readouterr().err
+    assert evaluate.main(expert_flags("x", "--videos", "-1")) == 2
+    assert "--videos must be >= 0" in capsys.readouterr().err
+    assert evaluate.main(expert_flags("x", "--videos", "1", "--video_size", "32")) == 2
+    assert "WIDTHxHEIGHT" in capsys.readouterr().err
+    monkeypatch.setattr(video, "_has_ffmpeg", lambda: False)
+    assert evaluate.main(expert_flags("x", "--videos", "1", "--video_format", "mp4")) == 2
+    assert "imageio-ffmpeg" in capsys.readouterr().err
+    assert not os.path.exists("x")
 
 
 @pytest.mark.slow
