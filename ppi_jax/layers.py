@@ -147,6 +147,24 @@ def attention_kernel(requested: str | None, q: jax.Array, k: jax.Array) -> str |
     return "cudnn" if ok else None
 
 
+def softmax_weights(q: jax.Array, k: jax.Array, mask: jax.Array | None) -> jax.Array:
+    """Explicit ``softmax(q k^T / sqrt(Dh))`` of the attention ``RelativeAttention`` runs.
+
+    Args:
+      q: (B, Lq, H, Dh) rotary-encoded queries; k: (B, Lk, H, Dh) keys.
+      mask: (B, 1, 1, Lk) bool (True = attend) or None.
+
+    Returns:
+      (B, H, Lq, Lk) float32, rows sum to one.
+    """
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
+    logits = logits / math.sqrt(q.shape[-1])
+    if mask is not None:
+        # A finite fill (not -inf) keeps fully masked rows finite, as XLA's path does.
+        logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+    return jax.nn.softmax(logits, axis=-1)
+
+
 class RelativeAttention(nn.Module):
     """Multi-head attention with rotary 3D positions and a post-LN residual.
 
@@ -159,6 +177,10 @@ class RelativeAttention(nn.Module):
     ``implementation=attention_kernel(attention_implementation, q, k)``; in jax
     0.10 ``None`` means the XLA path on every backend, ``"cudnn"`` asks for the
     fused cuDNN kernel wherever it accepts the shapes (see `attention_kernel`).
+    When the ``intermediates`` collection is mutable (``apply(...,
+    mutable=["intermediates"])``) the layer also sows its softmax weights
+    ``softmax_weights(q, k, mask)`` (B, H, Lq, Lk) as ``attention_weights``;
+    otherwise nothing extra is computed.
     """
 
     width: int
@@ -260,6 +282,9 @@ class RelativeAttention(nn.Module):
           (B, Lq, D): ``LayerNorm(query + W_o attention)``.
         """
         q, k, v, mask = self._heads(query, context, query_pos, context_pos, cond, context_mask)
+        if self.is_mutable_collection("intermediates"):
+            # Only for inspection (ppi_jax.attention_maps); the output below is unchanged.
+            self.sow("intermediates", "attention_weights", softmax_weights(q, k, mask))
         attended = jax.nn.dot_product_attention(
             q, k, v, mask=mask, implementation=attention_kernel(self.attention_implementation, q, k)
         )
@@ -283,13 +308,7 @@ class RelativeAttention(nn.Module):
           (B, H, Lq, Lk) float32, rows sum to one.
         """
         q, k, _, mask = self._heads(query, context, query_pos, context_pos, cond, context_mask)
-        logits = jnp.einsum(
-            "bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32
-        ) / math.sqrt(q.shape[-1])
-        if mask is not None:
-            # A finite fill (not -inf) keeps fully masked rows finite, as XLA's path does.
-            logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
-        return jax.nn.softmax(logits, axis=-1)
+        return softmax_weights(q, k, mask)
 
 
 class AttentionBlock(nn.Module):
@@ -391,7 +410,8 @@ class AttentionStack(nn.Module):
         block_cls = nn.remat(_ScannedBlock) if self.remat else _ScannedBlock
         scanned = nn.scan(
             block_cls,
-            variable_axes={"params": 0},
+            # Sown attention weights stack on the layer axis too: (num_layers, B, H, L, L).
+            variable_axes={"params": 0, "intermediates": 0},
             split_rngs={"params": True},
             in_axes=(nn.broadcast, nn.broadcast, nn.broadcast),
             length=self.num_layers,
