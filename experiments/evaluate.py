@@ -54,6 +54,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from envs_mjx import metrics as env_metrics
+from envs_mjx import variants as env_variants
 from envs_mjx import video
 from envs_mjx.rollout import episode_keys, expert_policy, rollout_episodes
 from ppi_jax import evaluation
@@ -450,7 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--variants",
         nargs="+",
         default=[DEFAULT_VARIANT],
-        help="env variants; not 'default' = env config override variant=<name>",
+        help="env variants (envs_mjx.variants): names, group names (unseen_object, lighting, "
+        "distractors) or 'all'; not 'default' = env config override variant=<name>",
     )
     parser.add_argument("--num_episodes", type=int, default=100)
     parser.add_argument(
@@ -554,7 +556,7 @@ def prepare(args) -> dict:
     if args.videos:
         video.check_video_path(f"episode.{args.video_format}")
     envs = [(task, variant, make_env(task, variant, run_config))
-            for task in tasks for variant in args.variants]  # fmt: skip
+            for task in tasks for variant in env_variants.expand(args.variants)]  # fmt: skip
     if args.videos:
         for task, _, env in envs:
             try:
