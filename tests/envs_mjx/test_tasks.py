@@ -115,11 +115,12 @@ def test_interface_shapes(name):
         jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((8,), jnp.float32))
 
 
-# The first three tasks run their expert in the default suite; the four later ones
-# (about 80 s of CPU compile each) only under `pytest -m slow`, to keep CI under 25
-# minutes. Their success rules and scenes have cheap tests of their own
-# (test_free_object_tasks.py, test_articulated_tasks.py).
-FAST_EXPERT_TASKS = ("lift_ball", "push_box", "lift_tray")
+# CI time: one expert rollout (~65 s of CPU compile) in the default run; the other six
+# tasks' rollouts (65-80 s each) only under `pytest -m slow tests/envs_mjx/test_tasks.py`,
+# to keep CI under 25 minutes. Their success rules and scenes have cheap tests of their own
+# (test_free_object_tasks.py, test_articulated_tasks.py), and the experts' success on 256
+# seeds is measured through the harness (README).
+FAST_EXPERT_TASKS = ("lift_ball",)
 EXPERT_CASES = [
     name if name in FAST_EXPERT_TASKS else pytest.param(name, marks=pytest.mark.slow)
     for name in TASKS

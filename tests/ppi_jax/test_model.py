@@ -119,7 +119,16 @@ def test_continuous_loss_has_no_gradient_into_interface_stages(full):
     assert float(optax.tree.norm(gk["pointflow_stage"])) > 0.0
 
 
-@pytest.mark.parametrize("variant", list(presets.VARIANTS))
+# CI time: the full model and the continuous-only one (the two ends of the ablation table)
+# run by default; the three intermediate variants (one compile each, ~40 s) are slow.
+FAST_OVERFIT_VARIANTS = ("ppi", "continuous")
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [v if v in FAST_OVERFIT_VARIANTS else pytest.param(v, marks=pytest.mark.slow)
+     for v in presets.VARIANTS],
+)  # fmt: skip
 def test_variant_initialises_and_overfits_one_batch(variant):
     cfg = tiny_config(variant)
     pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
