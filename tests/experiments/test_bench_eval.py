@@ -117,6 +117,7 @@ sys.exit(bench_eval.main(sys.argv[1:]))
 """
 
 
+@pytest.mark.slow  # ~50 s of compile; slow to keep CI under 25 minutes
 def test_main_cpu_preset_report(tmp_path):
     out = tmp_path / "bench.json"
     flags = ["--presets", "cpu", "--task", "lift_tray", "--batch_size", str(BATCH),
