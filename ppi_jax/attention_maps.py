@@ -23,7 +23,7 @@ over heads and over the group's tokens, kept per stage layer and also averaged
 over layers. They are the raw softmax weights: a group's weights over the scene
 sum to its ``scene_share`` (the rest goes to its own and earlier stages' tokens).
 ``plot_attention_maps`` draws one scatter per group; matplotlib is imported
-only there, with the Agg backend.
+only there, object API only (no pyplot, no global backend switch).
 """
 
 from __future__ import annotations
@@ -249,11 +249,10 @@ def plot_attention_maps(
     """
     if view not in ("3d", "top"):
         raise ValueError(f"view must be '3d' or 'top', got {view!r}")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # The object API (no pyplot): no global backend switch, notebooks keep inline plots.
     import matplotlib.ticker
+    import mpl_toolkits.mplot3d  # noqa: F401  (registers the "3d" projection)
+    from matplotlib.figure import Figure
 
     # Canonical order (a jitted result's dicts come back sorted by name).
     groups = [g for g in GROUPS if g in result["weights"]]
@@ -263,7 +262,7 @@ def plot_attention_maps(
     cloud = np.asarray(result["cloud_xyz"][index])
     cols = min(3, len(groups))
     rows = math.ceil(len(groups) / cols)
-    fig = plt.figure(figsize=(4.8 * cols, 4.2 * rows), dpi=110)
+    fig = Figure(figsize=(4.8 * cols, 4.2 * rows), dpi=110)
     for i, group in enumerate(groups):
         w = np.asarray(result["weights"][group][index])
         share = float(np.asarray(result["scene_share"][group][index]))
@@ -296,5 +295,4 @@ def plot_attention_maps(
     fig.suptitle(title or f"attention over the scene tokens, denoising step {step}", fontsize=11)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
     return path

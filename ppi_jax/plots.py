@@ -5,7 +5,8 @@ and writes ``workdir/training.png``: the training loss and the validation loss
 (log scale, left) and, when the trainer evaluated it, the closed-loop success
 rate (right axis), so one can see whether the lowest validation loss and the
 highest success fall on the same checkpoint (REFERENCE: often they do not).
-matplotlib is imported only here, with the non-interactive Agg backend.
+matplotlib is imported only here, and only its object API (``Figure``, no pyplot): drawing
+changes no global backend, so inline plots in a notebook keep working.
 """
 
 from __future__ import annotations
@@ -38,16 +39,14 @@ def read_curves(workdir: str) -> dict[str, tuple[list[int], list[float]]]:
 
 def plot_training(workdir: str, out: str | None = None, title: str | None = None) -> str:
     """Writes the training curves of ``workdir`` to ``out`` (default ``workdir/training.png``)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     curves = read_curves(workdir)
     if "train_loss" not in curves:
         raise ValueError(f"{workdir}/metrics.jsonl has no training records")
     out = out or os.path.join(workdir, "training.png")
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    fig = Figure(figsize=(7, 4), dpi=120)
+    ax = fig.subplots()
     ax.plot(*curves["train_loss"], color="tab:blue", label="train loss")
     if "val_loss" in curves:
         ax.plot(*curves["val_loss"], "o-", color="tab:orange", label="validation loss")
@@ -67,5 +66,4 @@ def plot_training(workdir: str, out: str | None = None, title: str | None = None
     ax.set_title(title or os.path.basename(os.path.abspath(workdir)))
     fig.tight_layout()
     fig.savefig(out)
-    plt.close(fig)
     return out
