@@ -150,9 +150,9 @@ def _assert_obs_change(task: str, name: str, ref_obs: dict, obs: dict, env) -> N
         assert picked < picked_ref, (task, picked, picked_ref)  # a smaller object, fewer points
 
 
-# One env compile per variant (CI time): the fast run takes three whose observation checks
+# One env compile per variant (CI time): the fast run takes two whose observation checks
 # are exact; every variant of every task (flicker included) runs in the slow test below.
-FAST_VARIANTS = ("unseen_color", "lighting_dark", "distractors_many")
+FAST_VARIANTS = ("lighting_dark", "distractors_many")
 
 
 def test_variants_change_the_observation_of_lift_ball():
