@@ -124,7 +124,7 @@ def _assert_obs_change(task: str, name: str, ref_obs: dict, obs: dict, env) -> N
     np.testing.assert_array_equal(obs["proprio"], ref_obs["proprio"])
     if name == "unseen_color":
         picked = obs["segment"] == 3 + env.tracked_object
-        assert picked.sum() > 10, task
+        assert picked.sum() >= 3, task  # a 5 cm cube gets ~8 of 2048 points
         np.testing.assert_allclose(obs["points"], ref_obs["points"])  # same geometry
         hue = obs["colors"][picked] / np.maximum(obs["colors"][picked].max(-1, keepdims=True),
                                                  1e-6)  # fmt: skip
