@@ -64,16 +64,11 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
     h = config.cube_half
     body = spec.worldbody.add_body(name=CUBE, pos=[*scene.WORKSPACE_CENTER, scene.TABLE_TOP_Z + h])
     body.add_freejoint(name=f"{CUBE}_joint")
-    body.add_geom(
-        name=f"{CUBE}_geom",
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        size=[h, h, h],
-        mass=config.cube_mass,
-        rgba=[0.85, 0.12, 0.1, 1.0],
-        contype=robot.BITS.obj,
-        conaffinity=robot.BITS.object_affinity,
-        friction=[1.0, 0.005, 0.0001],
-    )
+    common.add_box(
+        body, f"{CUBE}_geom", (0.0, 0.0, 0.0), (h, h, h), (0.85, 0.12, 0.1, 1.0),
+        robot.BITS.obj, robot.BITS.object_affinity,
+        mass=config.cube_mass, friction=[1.0, 0.005, 0.0001],
+    )  # fmt: skip
     return [CUBE]
 
 
