@@ -41,7 +41,7 @@ CASES = {
 CPU_DEFAULT = {"cpu_ddim10": (1, 64), "simple_ddim5": (1,)}
 
 
-def bench_case(name, batches, repeats, dtype, fps="xla"):
+def bench_case(name, batches, repeats, dtype, fps="auto"):
     preset, sampler, steps, default_batches = CASES[name]
     cfg = presets.model_config(preset)
     cfg.dtype = dtype
@@ -107,7 +107,7 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     ap.add_argument(
         "--fps",
-        default="xla",
+        default="auto",
         choices=["xla", "pallas", "auto"],
         help="farthest point sampling implementation (model.fps_implementation)",
     )

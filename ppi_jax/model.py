@@ -168,7 +168,7 @@ class PPIDenoiser(nn.Module):
             levels=tuple(dict(v) for v in cfg.sa_levels),
             norm=cfg.sa_norm,
             remat=bool(cfg.remat),
-            fps_implementation=cfg.get("fps_implementation", "xla"),
+            fps_implementation=cfg.get("fps_implementation", "auto"),
             dtype=compute_dtype(cfg),
             name="pointnet2",
         )

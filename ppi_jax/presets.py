@@ -59,8 +59,9 @@ def _base() -> ml_collections.ConfigDict:
     # jax.nn.dot_product_attention kernel: "" (XLA), "cudnn" (fused; GPU, bfloat16 only).
     c.attention_implementation = ""
     # Farthest point sampling: "xla" (a loop of small kernels), "pallas" (one GPU kernel per
-    # cloud, ppi_jax.fps_pallas) or "auto" (pallas on a GPU, else xla); same indices.
-    c.fps_implementation = "xla"
+    # cloud, ppi_jax.fps_pallas) or "auto" (pallas on a GPU, else xla); same indices. On an
+    # H100 the kernel is 3.4-5.2x faster than the loop (README, experiments/bench_fps.py).
+    c.fps_implementation = "auto"
     c.diffusion = ml_collections.ConfigDict(
         dict(
             num_train_steps=1000,
@@ -158,7 +159,7 @@ def validate(cfg) -> None:
         )
     if cfg.get("attention_implementation", "") == "cudnn" and cfg.dtype != "bfloat16":
         raise ValueError("model.attention_implementation='cudnn' needs model.dtype='bfloat16'")
-    if cfg.get("fps_implementation", "xla") not in ("xla", "pallas", "auto"):
+    if cfg.get("fps_implementation", "auto") not in ("xla", "pallas", "auto"):
         raise ValueError(
             f"model.fps_implementation={cfg.fps_implementation!r}; valid: xla, pallas, auto"
         )

@@ -238,3 +238,23 @@ def test_paper_preset_parameter_count_is_close_to_the_authors():
     # Parameter count does not depend on the number of points or tokens.
     assert 10e6 < n < 40e6, n
     assert isinstance(pol.module, PPIDenoiser)
+
+
+@pytest.mark.slow
+def test_pallas_fps_gives_the_same_loss_and_gradients():
+    # The model with its FPS as the Pallas kernel (interpreted on CPU; the default "auto"
+    # picks it on a GPU) differentiates like the XLA loop: the sampled indices are data,
+    # so the loss and every gradient are bit-identical. About a minute on 2 cores.
+    results = {}
+    for impl in ("xla", "pallas"):
+        cfg = tiny_config("ppi")
+        cfg.fps_implementation = impl
+        pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
+        batch = policy_lib.example_batch(cfg, 2, jax.random.PRNGKey(1))
+        params = jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
+        grad_fn = jax.jit(jax.value_and_grad(pol.loss, has_aux=True))
+        (loss, _), grads = grad_fn(params, batch, jax.random.PRNGKey(3))
+        results[impl] = (float(loss), jax.tree.leaves(grads))
+    assert results["xla"][0] == results["pallas"][0]
+    for a, b in zip(results["xla"][1], results["pallas"][1], strict=True):
+        np.testing.assert_array_equal(a, b)
