@@ -411,10 +411,17 @@ def _scaled(value, scale: float, digits: int) -> str:
     return "n/a" if value is None else f"{value * scale:.{digits}f}"
 
 
+def _mean_median(summary: dict, name: str, scale: float) -> str:
+    mean = _scaled(summary.get(name), scale, 1)
+    median = summary.get(f"{name}_median")
+    return mean if median is None else f"{mean} ({_scaled(median, scale, 1)})"
+
+
 def format_table(reports: list[dict]) -> str:
-    """One row per (task, variant); errors in mm / degrees."""
+    """One row per (task, variant); interface errors as mean (median) in mm / degrees."""
     header = ("task", "variant", "policy", "episodes", "success % [95% CI]", "steps",
-              "pointflow mm", "keypose mm", "keypose deg", "table contacts/ep")  # fmt: skip
+              "pointflow mm (median)", "keypose mm (median)", "keypose deg (median)",
+              "table contacts/ep")  # fmt: skip
     rows = [header]
     for r in reports:
         s = r["summary"]
@@ -423,9 +430,9 @@ def format_table(reports: list[dict]) -> str:
             r["task"], r["variant"], r["policy"], str(s["num_episodes"]),
             f"{100 * s['success_rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]",
             _scaled(s["mean_steps_to_success"], 1, 1),
-            _scaled(s.get("pointflow_error"), 1e3, 1),
-            _scaled(s.get("keypose_pos_error"), 1e3, 1),
-            _scaled(s.get("keypose_rot_error"), 180 / math.pi, 1),
+            _mean_median(s, "pointflow_error", 1e3),
+            _mean_median(s, "keypose_pos_error", 1e3),
+            _mean_median(s, "keypose_rot_error", 180 / math.pi),
             _scaled(s.get("table_contacts_per_episode"), 1, 2),
         ))  # fmt: skip
     widths = [max(len(row[i]) for row in rows) for i in range(len(header))]

@@ -290,6 +290,12 @@ def _finite_mean(x: np.ndarray) -> float | None:
     return float(x.mean()) if x.size else None
 
 
+def _finite_median(x: np.ndarray) -> float | None:
+    x = np.asarray(x, np.float64)
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if x.size else None
+
+
 def summarize_episodes(episodes: dict[str, np.ndarray]) -> dict[str, Any]:
     """Summary of per-episode results (JSON-ready: floats, ints, None).
 
@@ -301,7 +307,9 @@ def summarize_episodes(episodes: dict[str, np.ndarray]) -> dict[str, Any]:
       ``num_episodes``, ``successes``, ``success_rate``, ``success_ci95`` (Wilson),
       ``final_success_rate``, ``mean_steps_to_success`` / ``median_steps_to_success``
       (over successful episodes; None if none), the mean of each interface error over
-      the episodes that have one (None if none), ``table_contacts_per_episode``,
+      the episodes that have one (None if none) and its median as ``<name>_median``
+      (an object knocked off the table puts an episode's errors in metres, and the mean
+      follows such episodes; the median does not), ``table_contacts_per_episode``,
       ``table_contact_steps_per_episode`` and ``episodes_with_table_contact`` (fraction).
     """
     success = np.asarray(episodes["success"], bool)
@@ -320,6 +328,7 @@ def summarize_episodes(episodes: dict[str, np.ndarray]) -> dict[str, Any]:
     for name in INTERFACE_METRICS:
         if name in episodes:
             out[name] = _finite_mean(episodes[name])
+            out[f"{name}_median"] = _finite_median(episodes[name])
     if "table_contacts" in episodes:
         contacts = np.asarray(episodes["table_contacts"], np.float64)
         out["table_contacts_per_episode"] = float(contacts.mean()) if n else 0.0

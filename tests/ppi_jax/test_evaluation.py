@@ -211,7 +211,7 @@ def test_summary_of_episodes():
         "success": np.array([True, False, True, True]),
         "final_success": np.array([True, False, False, True]),
         "steps_to_success": np.array([5, -1, 7, 12]),
-        "pointflow_error": np.array([0.01, np.nan, 0.03, 0.02]),
+        "pointflow_error": np.array([0.01, np.nan, 0.03, 0.5]),  # one outlier
         "keypose_pos_error": np.full(4, np.nan),
         "table_contacts": np.array([0, 3, 0, 1]),
         "table_contact_steps": np.array([0, 2, 0, 1]),
@@ -221,8 +221,10 @@ def test_summary_of_episodes():
     assert s["success_ci95"] == list(evaluation.wilson_interval(3, 4))
     assert s["final_success_rate"] == 0.5
     assert s["mean_steps_to_success"] == 8.0 and s["median_steps_to_success"] == 7.0
-    assert s["pointflow_error"] == pytest.approx(0.02)
-    assert s["keypose_pos_error"] is None and "keypose_rot_error" not in s
+    assert s["pointflow_error"] == pytest.approx(0.18)
+    assert s["pointflow_error_median"] == pytest.approx(0.03)  # the outlier does not move it
+    assert s["keypose_pos_error"] is None and s["keypose_pos_error_median"] is None
+    assert "keypose_rot_error" not in s and "keypose_rot_error_median" not in s
     assert s["table_contacts_per_episode"] == 1.0
     assert s["table_contact_steps_per_episode"] == 0.75
     assert s["episodes_with_table_contact"] == 0.5

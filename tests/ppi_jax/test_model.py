@@ -47,8 +47,12 @@ def _denoise(pol, params, batch, kp, ct, t):
     return pol.module.apply(params, **o, t=t, noisy_keyposes=kp, noisy_actions=ct)
 
 
-def _denoise_jit(pol, *args):
-    return jax.jit(lambda *a: _denoise(pol, *a))(*args)
+@pytest.fixture(scope="module")
+def denoise(full):
+    """One jitted denoiser call of the fixture's policy, compiled once for the module's
+    perturbation tests (a new jit per call, or eager apply, costs a compile each)."""
+    pol = full[1]
+    return jax.jit(lambda params, batch, kp, ct, t: _denoise(pol, params, batch, kp, ct, t))
 
 
 def _noisy_inputs(cfg, key, b=2):
@@ -58,26 +62,24 @@ def _noisy_inputs(cfg, key, b=2):
     return kp, ct
 
 
-def test_continuous_tokens_do_not_affect_keyposes_or_pointflow(full):
+def test_continuous_tokens_do_not_affect_keyposes_or_pointflow(full, denoise):
     cfg, pol, params, batch = full
     kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(2))
     t = jnp.array([3, 40])
-    a = _denoise_jit(pol, params, batch, kp, ct, t)
-    b = _denoise(
-        pol, params, batch, kp, ct + 5.0 * jax.random.normal(jax.random.PRNGKey(3), ct.shape), t
-    )
+    a = denoise(params, batch, kp, ct, t)
+    b = denoise(params, batch, kp, ct + 5.0 * jax.random.normal(jax.random.PRNGKey(3), ct.shape), t)
     for name in ("keypose_eps_pos", "keypose_eps_rot", "keypose_open_logit", "pointflow"):
         np.testing.assert_allclose(a[name], b[name], atol=1e-6, err_msg=name)
     # ... while the continuous outputs do change (the test can fail).
     assert float(jnp.max(jnp.abs(a["action_eps_pos"] - b["action_eps_pos"]))) > 1e-3
 
 
-def test_keypose_tokens_do_not_affect_pointflow(full):
+def test_keypose_tokens_do_not_affect_pointflow(full, denoise):
     cfg, pol, params, batch = full
     kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(4))
     t = jnp.array([7, 7])
-    a = _denoise_jit(pol, params, batch, kp, ct, t)
-    b = _denoise_jit(pol, params, batch, kp + 3.0, ct, t)
+    a = denoise(params, batch, kp, ct, t)
+    b = denoise(params, batch, kp + 3.0, ct, t)
     np.testing.assert_allclose(a["pointflow"], b["pointflow"], atol=1e-6)
     assert float(jnp.max(jnp.abs(a["keypose_eps_pos"] - b["keypose_eps_pos"]))) > 1e-3
     # Keyposes feed the continuous stage.
@@ -98,15 +100,19 @@ def test_continuous_loss_has_no_gradient_into_interface_stages(full):
     kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(5))
     t = jnp.array([10, 20])
 
-    def continuous_loss(p):
-        out = _denoise(pol, p, batch, kp, ct, t)
-        return jnp.sum(out["action_eps_pos"] ** 2) + jnp.sum(out["action_eps_rot"] ** 2)
+    @jax.jit
+    def loss_gradients(p):
+        """Gradients of sum(continuous eps^2) and of sum(keypose position eps^2): one
+        forward pass pulled back twice (one compile instead of two)."""
+        out, pullback = jax.vjp(lambda q: _denoise(pol, q, batch, kp, ct, t), p)
+        zeros = jax.tree.map(jnp.zeros_like, out)
+        continuous = dict(zeros, action_eps_pos=2.0 * out["action_eps_pos"],
+                          action_eps_rot=2.0 * out["action_eps_rot"])  # fmt: skip
+        keypose = dict(zeros, keypose_eps_pos=2.0 * out["keypose_eps_pos"])
+        return pullback(continuous)[0], pullback(keypose)[0]
 
-    def keypose_loss(p):
-        out = _denoise(pol, p, batch, kp, ct, t)
-        return jnp.sum(out["keypose_eps_pos"] ** 2)
-
-    g = jax.jit(jax.grad(continuous_loss))(params)["params"]
+    g, gk = loss_gradients(params)
+    g, gk = g["params"], gk["params"]
     for name in ("pointflow_stage", "keypose_stage", "pointflow_head", "query_mlp"):
         norm = optax.tree.norm(g[name])
         assert float(norm) == 0.0, f"continuous loss leaks gradient into {name}: {norm}"
@@ -114,7 +120,6 @@ def test_continuous_loss_has_no_gradient_into_interface_stages(full):
     for name in ("continuous_stage", "pos_head", "traj_encoder", "cloud_cross_0"):
         assert float(optax.tree.norm(g[name])) > 0.0, name
     # The keypose loss trains the keypose and pointflow stages (the check is not vacuous).
-    gk = jax.jit(jax.grad(keypose_loss))(params)["params"]
     assert float(optax.tree.norm(gk["keypose_stage"])) > 0.0
     assert float(optax.tree.norm(gk["pointflow_stage"])) > 0.0
 
