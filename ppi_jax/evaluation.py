@@ -308,8 +308,8 @@ def summarize_episodes(episodes: dict[str, np.ndarray]) -> dict[str, Any]:
       ``final_success_rate``, ``mean_steps_to_success`` / ``median_steps_to_success``
       (over successful episodes; None if none), the mean of each interface error over
       the episodes that have one (None if none) and its median as ``<name>_median``
-      (a failed episode can score errors of metres, and the mean follows such episodes;
-      the median does not), ``table_contacts_per_episode``,
+      (an episode that knocks the object off the table scores errors of metres, and the
+      mean follows such episodes; the median does not), ``table_contacts_per_episode``,
       ``table_contact_steps_per_episode`` and ``episodes_with_table_contact`` (fraction).
     """
     success = np.asarray(episodes["success"], bool)
