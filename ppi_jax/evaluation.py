@@ -284,16 +284,11 @@ def interface_errors(
 
 
 # ---------------------------------------------------------------------- summaries
-def _finite_mean(x: np.ndarray) -> float | None:
+def _finite_stat(x: np.ndarray, stat) -> float | None:
+    """``stat`` (np.mean, np.median) of the finite entries of ``x``; None if there are none."""
     x = np.asarray(x, np.float64)
     x = x[np.isfinite(x)]
-    return float(x.mean()) if x.size else None
-
-
-def _finite_median(x: np.ndarray) -> float | None:
-    x = np.asarray(x, np.float64)
-    x = x[np.isfinite(x)]
-    return float(np.median(x)) if x.size else None
+    return float(stat(x)) if x.size else None
 
 
 def summarize_episodes(episodes: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -327,8 +322,8 @@ def summarize_episodes(episodes: dict[str, np.ndarray]) -> dict[str, Any]:
     }
     for name in INTERFACE_METRICS:
         if name in episodes:
-            out[name] = _finite_mean(episodes[name])
-            out[f"{name}_median"] = _finite_median(episodes[name])
+            out[name] = _finite_stat(episodes[name], np.mean)
+            out[f"{name}_median"] = _finite_stat(episodes[name], np.median)
     if "table_contacts" in episodes:
         contacts = np.asarray(episodes["table_contacts"], np.float64)
         out["table_contacts_per_episode"] = float(contacts.mean()) if n else 0.0
