@@ -22,11 +22,6 @@ def tiny_config(variant="ppi"):
     c.num_keyposes = 2
     c.horizon = 5
     c.lang_dim = 4
-    # Two stage layers keep the multi-layer paths a leak could take; one cross-attention
-    # and one head layer (CI time: XLA compile time grows with the layer count).
-    c.num_cross_layers = 1
-    c.num_stage_layers = 2
-    c.num_head_layers = 1
     c.sa_levels = [
         dict(num_centroids=16, radius=0.3, nsample=8, mlp=(16, 16)),
         dict(num_centroids=8, radius=0.6, nsample=8, mlp=(24, 24)),
