@@ -1,0 +1,254 @@
+"""Where the time goes: a profiler trace of the loss gradient or of ``sample``, summed by source line.
+
+    python -m experiments.profile_step --what grad:cpu:8 --out /tmp/prof          # CPU
+    python -m experiments.profile_step --what grad:paper:64,sample:paper:1:ddim:20 \\
+        --dtype bfloat16 --out $OUT/prof                                        # an H100
+
+Each ``--what`` entry is ``grad:PRESET:BATCH`` (the jitted loss and gradient
+of the training step, random weights and a random batch of the real shapes)
+or ``sample:PRESET:BATCH:SAMPLER:STEPS`` (one jitted ``sample`` call). The
+function is compiled, warmed up, then run ``--repeats`` times inside
+``jax.profiler.trace``. The trace's device events (host thunk events on a CPU)
+are matched to the optimised HLO's instructions and summed by the Python
+source line that XLA's metadata names, so a table reads e.g.
+"pointcloud.py:259 top_k 41 %".
+
+Prints per entry: wall time per call, device-busy time per call (union of the
+kernel intervals; wall much larger than busy means launch- or host-bound),
+kernels per call, and the top source lines and HLO ops by device time. Writes
+``summary.json`` and the raw trace (open it in Perfetto or TensorBoard) under
+``--out``. A benchmark tool, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import time
+
+import jax
+
+from ppi_jax import policy as policy_lib
+from ppi_jax import presets
+
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
+_FIELD = re.compile(r'(\w+)=("(?:[^"\\]|\\.)*"|\d+)')
+_TABLE_ROW = re.compile(r'^(\d+) (?:"(.*)"|\{(.*)\})$')
+_PROJECT_DIRS = ("ppi_jax", "envs_mjx", "experiments")
+
+
+def _stack_tables(lines: list[str]) -> dict[str, dict[int, object]]:
+    """The FileNames / FunctionNames / FileLocations / StackFrames tables of an HLO dump."""
+    tables, current = {}, None
+    for line in lines:
+        text = line.strip()
+        if text in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            current = tables.setdefault(text, {})
+            continue
+        m = _TABLE_ROW.match(text) if current is not None else None
+        if not m:
+            current = None
+            continue
+        value = m.group(2) if m.group(2) is not None else dict(_FIELD.findall(m.group(3)))
+        current[int(m.group(1))] = value
+    return tables
+
+
+def _frame_location(tables, frame_id: int) -> str | None:
+    """'file.py:LINE' of the innermost frame of ``frame_id``'s stack that lies in this
+    project (the innermost frame at all if none does)."""
+    frames, locs = tables.get("StackFrames", {}), tables.get("FileLocations", {})
+    files = tables.get("FileNames", {})
+    first, seen = None, set()
+    while frame_id in frames and frame_id not in seen:
+        seen.add(frame_id)
+        frame = frames[frame_id]
+        loc = locs.get(int(frame.get("file_location_id", 0)), {})
+        path = files.get(int(loc.get("file_name_id", 0)), "?")
+        here = f"{os.path.basename(path)}:{loc.get('line', '?')}"
+        first = first or here
+        if any(f"/{d}/" in f"/{path}" for d in _PROJECT_DIRS):
+            return here
+        # The dump prints each parent as its id + 1 (0 + 1 for a root frame).
+        frame_id = int(frame.get("parent_frame_id", 1)) - 1
+    return first
+
+
+def hlo_sources(hlo_text: str) -> dict[str, dict[str, str]]:
+    """Instruction name -> its metadata (op_name, and ``where``: 'file.py:LINE')."""
+    lines = hlo_text.splitlines()
+    tables = _stack_tables(lines)
+    out = {}
+    for line in lines:
+        m = _INSTR.match(line)
+        if not m:
+            continue
+        meta = {k: v.strip('"') for k, v in _FIELD.findall(m.group(2))}
+        if "stack_frame_id" in meta:
+            meta["where"] = _frame_location(tables, int(meta["stack_frame_id"]))
+        elif "source_file" in meta:
+            meta["where"] = f"{os.path.basename(meta['source_file'])}:{meta.get('source_line', '?')}"
+        out[m.group(1)] = meta
+    return out
+
+
+def load_trace_events(trace_dir: str) -> list[dict]:
+    """The complete ('X') events of the newest perfetto trace under ``trace_dir``."""
+    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True))
+    if not paths:
+        raise FileNotFoundError(f"no perfetto_trace.json.gz under {trace_dir}")
+    with gzip.open(paths[-1]) as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    names = {e["pid"]: e["args"]["name"] for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}  # fmt: skip
+    for e in events:
+        e["_process"] = names.get(e.get("pid"), "")
+    return [e for e in events if e.get("ph") == "X"]
+
+
+def op_events(events: list[dict], module_hint: str) -> list[dict]:
+    """Events of XLA ops of the profiled module: on the GPU if there is one, else host thunks."""
+    ops = [e for e in events if "hlo_op" in (e.get("args") or {})
+           and module_hint in e["args"].get("hlo_module", "")]  # fmt: skip
+    device = [e for e in ops if "/device:" in e["_process"]]
+    return device or ops
+
+
+def busy_us(events: list[dict]) -> float:
+    """Length of the union of the events' [ts, ts + dur] intervals (microseconds)."""
+    total, end = 0.0, -float("inf")
+    for e in sorted(events, key=lambda e: e["ts"]):
+        start, stop = e["ts"], e["ts"] + e.get("dur", 0)
+        if start > end:
+            total += stop - start
+            end = stop
+        elif stop > end:
+            total += stop - end
+            end = stop
+    return total
+
+
+def source_key(meta: dict[str, str] | None) -> str:
+    """'file.py:line primitive' from an instruction's metadata, '?' when it has none."""
+    if not meta:
+        return "?"
+    prim = meta.get("op_name", "").rsplit("/", 1)[-1]
+    return f"{meta.get('where') or '?'} {prim}".strip()
+
+
+def summarise(events: list[dict], sources: dict, calls: int, top: int) -> dict:
+    """Per-call totals and the top source lines / ops by summed duration."""
+    by_source, by_op = collections.Counter(), collections.Counter()
+    for e in events:
+        op = e["args"]["hlo_op"]
+        by_source[source_key(sources.get(op))] += e.get("dur", 0)
+        by_op[op] += e.get("dur", 0)
+    total = sum(by_source.values()) or 1.0
+
+    def rows(counter):
+        return [{"name": k, "ms_per_call": v / 1e3 / calls, "share": v / total}
+                for k, v in counter.most_common(top)]  # fmt: skip
+
+    return {
+        "kernels_per_call": len(events) / calls,
+        "kernel_ms_per_call": total / 1e3 / calls,
+        "busy_ms_per_call": busy_us(events) / 1e3 / calls,
+        "by_source": rows(by_source),
+        "by_op": rows(by_op),
+    }
+
+
+def build(entry: str, dtype: str, attention: str | None):
+    """(jitted fn, args, label) for one ``--what`` entry."""
+    parts = entry.split(":")
+    kind, preset, batch = parts[0], parts[1], int(parts[2])
+    cfg = presets.model_config(preset)
+    cfg.dtype = dtype
+    if attention:
+        cfg.attention_implementation = attention
+    elif dtype == "bfloat16" and jax.default_backend() == "gpu":
+        cfg.attention_implementation = "cudnn"
+    pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
+    key = jax.random.PRNGKey(0)
+    if kind == "grad":
+        batch_ = policy_lib.example_batch(cfg, batch, jax.random.PRNGKey(1), with_targets=True)
+        obs = {k: batch_[k][:1] for k in policy_lib.OBS_KEYS}
+        params = jax.jit(pol.init)(key, obs)
+        fn = jax.jit(jax.value_and_grad(lambda p, b, k: pol.loss(p, b, k)[0]))
+        return fn, (params, batch_, key), f"grad_{preset}_b{batch}"
+    if kind == "sample":
+        sampler, steps = parts[3], int(parts[4])
+        obs = policy_lib.example_batch(cfg, batch, jax.random.PRNGKey(1), with_targets=False)
+        params = jax.jit(pol.init)(key, obs)
+        fn = jax.jit(lambda p, o, k: pol.sample(p, o, k, sampler=sampler, steps=steps))
+        return fn, (params, obs, key), f"sample_{preset}_b{batch}_{sampler}{steps}"
+    raise SystemExit(f"--what entry {entry!r}: expected grad:PRESET:B or sample:PRESET:B:SAMPLER:STEPS")
+
+
+def profile_entry(entry: str, args) -> dict:
+    fn, fn_args, label = build(entry, args.dtype, args.attention)
+    t0 = time.perf_counter()
+    compiled = fn.lower(*fn_args).compile()
+    compile_s = time.perf_counter() - t0
+    sources = hlo_sources(compiled.as_text())
+    jax.block_until_ready(compiled(*fn_args))
+    jax.block_until_ready(compiled(*fn_args))
+    trace_dir = os.path.join(args.out, label)
+    t0 = time.perf_counter()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        for _ in range(args.repeats):
+            out = compiled(*fn_args)
+        jax.block_until_ready(out)
+    wall_ms = 1e3 * (time.perf_counter() - t0) / args.repeats
+    events = op_events(load_trace_events(trace_dir), "")
+    summary = summarise(events, sources, args.repeats, args.top)
+    summary.update(entry=entry, label=label, compile_s=compile_s, wall_ms_per_call=wall_ms,
+                   matched=sum(e["args"]["hlo_op"] in sources for e in events) / max(len(events), 1))  # fmt: skip
+    return summary
+
+
+def format_summary(s: dict) -> str:
+    lines = [
+        f"## {s['label']}: wall {s['wall_ms_per_call']:.2f} ms/call (traced), device busy "
+        f"{s['busy_ms_per_call']:.2f} ms, kernel sum {s['kernel_ms_per_call']:.2f} ms, "
+        f"{s['kernels_per_call']:.0f} kernels/call, compile {s['compile_s']:.1f} s, "
+        f"{100 * s['matched']:.0f} % of events matched to HLO",
+        "| source line primitive | ms/call | share |",
+        "|---|---|---|",
+    ]
+    lines += [f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % |" for r in s["by_source"]]
+    lines += ["", "| HLO op | ms/call | share |", "|---|---|---|"]
+    lines += [f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % |" for r in s["by_op"][:15]]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--what", default="grad:cpu:8,sample:cpu:1:ddim:10")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    ap.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--out", default="profile")
+    args = ap.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    device = jax.devices()[0]
+    print(f"# {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, dtype {args.dtype}")
+    results = []
+    for entry in filter(None, args.what.split(",")):
+        results.append(profile_entry(entry, args))
+        print(format_summary(results[-1]), flush=True)
+        with open(os.path.join(args.out, "summary.json"), "w") as f:
+            json.dump({"device": device.device_kind, "jax": jax.__version__, "dtype": args.dtype,
+                       "results": results}, f, indent=2)  # fmt: skip
+    return results
+
+
+if __name__ == "__main__":
+    main()
