@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -27,6 +28,7 @@ import time
 import jax
 import numpy as np
 
+from experiments.profile_step import apply_overrides
 from ppi_jax import policy as policy_lib
 from ppi_jax import presets
 
@@ -41,9 +43,10 @@ CASES = {
 CPU_DEFAULT = {"cpu_ddim10": (1, 64), "simple_ddim5": (1,)}
 
 
-def bench_case(name, batches, repeats, dtype, fps="auto"):
+def bench_case(name, batches, repeats, dtype, fps="auto", overrides=()):
     preset, sampler, steps, default_batches = CASES[name]
     cfg = presets.model_config(preset)
+    apply_overrides(cfg, overrides)
     cfg.dtype = dtype
     if dtype == "bfloat16" and jax.default_backend() == "gpu":
         cfg.attention_implementation = "cudnn"
@@ -111,6 +114,13 @@ def main(argv=None):
         choices=["xla", "pallas", "auto"],
         help="farthest point sampling implementation (model.fps_implementation)",
     )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model-config override, e.g. --set layer_scan_unroll=0 (repeatable)",
+    )
     ap.add_argument("--out", default="bench_inference.json")
     args = ap.parse_args(argv)
     backend = jax.default_backend()
@@ -129,12 +139,24 @@ def main(argv=None):
     batches = tuple(int(b) for b in args.batches.split(",")) if args.batches else None
     device = jax.devices()[0]
     machine = f"{device.device_kind} ({backend}), {platform.processor() or platform.machine()}"
-    print(f"# machine: {machine}; jax {jax.__version__}; dtype {args.dtype}; fps {args.fps}")
+    print(
+        f"# machine: {machine}; jax {jax.__version__}; dtype {args.dtype}; fps {args.fps}; "
+        f"overrides {args.set}; XLA_FLAGS {os.environ.get('XLA_FLAGS', '')!r}"
+    )
     print(" | ".join(HEADER))
     rows = []
     for c in cases:
-        rows += bench_case(c, batches or per_case.get(c), args.repeats, args.dtype, args.fps)
-    result = dict(machine=machine, jax=jax.__version__, dtype=args.dtype, rows=rows)
+        rows += bench_case(
+            c, batches or per_case.get(c), args.repeats, args.dtype, args.fps, args.set
+        )
+    result = dict(
+        machine=machine,
+        jax=jax.__version__,
+        dtype=args.dtype,
+        overrides=args.set,
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
+        rows=rows,
+    )
     with open(args.out, "w") as f:
         json.dump(result, f, indent=2)
     print(f"# wrote {args.out}")

@@ -1,4 +1,4 @@
-"""Where the time goes: a profiler trace of the loss gradient or of ``sample``, summed by source line.
+"""Where the time goes: a profiler trace of the loss gradient or of ``sample``, by source line.
 
     python -m experiments.profile_step --what grad:cpu:8 --out /tmp/prof          # CPU
     python -m experiments.profile_step --what grad:paper:64,sample:paper:1:ddim:20 \\
@@ -92,21 +92,28 @@ def hlo_sources(hlo_text: str) -> dict[str, dict[str, str]]:
         if "stack_frame_id" in meta:
             meta["where"] = _frame_location(tables, int(meta["stack_frame_id"]))
         elif "source_file" in meta:
-            meta["where"] = f"{os.path.basename(meta['source_file'])}:{meta.get('source_line', '?')}"
+            meta["where"] = (
+                f"{os.path.basename(meta['source_file'])}:{meta.get('source_line', '?')}"
+            )
         out[m.group(1)] = meta
     return out
 
 
 def load_trace_events(trace_dir: str) -> list[dict]:
     """The complete ('X') events of the newest perfetto trace under ``trace_dir``."""
-    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True))
+    paths = sorted(
+        glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    )
     if not paths:
         raise FileNotFoundError(f"no perfetto_trace.json.gz under {trace_dir}")
     with gzip.open(paths[-1]) as f:
         trace = json.load(f)
     events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    names = {e["pid"]: e["args"]["name"] for e in events
-             if e.get("ph") == "M" and e.get("name") == "process_name"}  # fmt: skip
+    names = {
+        e["pid"]: e["args"]["name"]
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "process_name"
+    }
     for e in events:
         e["_process"] = names.get(e.get("pid"), "")
     return [e for e in events if e.get("ph") == "X"]
@@ -114,8 +121,11 @@ def load_trace_events(trace_dir: str) -> list[dict]:
 
 def op_events(events: list[dict], module_hint: str) -> list[dict]:
     """Events of XLA ops of the profiled module: on the GPU if there is one, else host thunks."""
-    ops = [e for e in events if "hlo_op" in (e.get("args") or {})
-           and module_hint in e["args"].get("hlo_module", "")]  # fmt: skip
+    ops = [
+        e
+        for e in events
+        if "hlo_op" in (e.get("args") or {}) and module_hint in e["args"].get("hlo_module", "")
+    ]
     device = [e for e in ops if "/device:" in e["_process"]]
     return device or ops
 
@@ -144,16 +154,23 @@ def source_key(meta: dict[str, str] | None) -> str:
 
 def summarise(events: list[dict], sources: dict, calls: int, top: int) -> dict:
     """Per-call totals and the top source lines / ops by summed duration."""
-    by_source, by_op = collections.Counter(), collections.Counter()
+    by_source, by_op, by_kernel = (
+        collections.Counter(),
+        collections.Counter(),
+        collections.Counter(),
+    )
     for e in events:
         op = e["args"]["hlo_op"]
         by_source[source_key(sources.get(op))] += e.get("dur", 0)
         by_op[op] += e.get("dur", 0)
+        by_kernel[e["name"][:90]] += e.get("dur", 0)
     total = sum(by_source.values()) or 1.0
 
     def rows(counter):
-        return [{"name": k, "ms_per_call": v / 1e3 / calls, "share": v / total}
-                for k, v in counter.most_common(top)]  # fmt: skip
+        return [
+            {"name": k, "ms_per_call": v / 1e3 / calls, "share": v / total}
+            for k, v in counter.most_common(top)
+        ]
 
     return {
         "kernels_per_call": len(events) / calls,
@@ -161,14 +178,29 @@ def summarise(events: list[dict], sources: dict, calls: int, top: int) -> dict:
         "busy_ms_per_call": busy_us(events) / 1e3 / calls,
         "by_source": rows(by_source),
         "by_op": rows(by_op),
+        "by_kernel": rows(by_kernel),
     }
 
 
-def build(entry: str, dtype: str, attention: str | None):
+def apply_overrides(cfg, overrides: list[str]) -> None:
+    """``["layer_scan_unroll=0", ...]``: set model-config fields (values parsed as JSON
+    where they parse, else kept as strings); unknown keys raise."""
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or key not in cfg:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE with KEY one of {sorted(cfg)}")
+        try:
+            cfg[key] = json.loads(value)
+        except json.JSONDecodeError:
+            cfg[key] = value
+
+
+def build(entry: str, dtype: str, attention: str | None, overrides: list[str] = ()):
     """(jitted fn, args, label) for one ``--what`` entry."""
     parts = entry.split(":")
     kind, preset, batch = parts[0], parts[1], int(parts[2])
     cfg = presets.model_config(preset)
+    apply_overrides(cfg, overrides)
     cfg.dtype = dtype
     if attention:
         cfg.attention_implementation = attention
@@ -188,11 +220,13 @@ def build(entry: str, dtype: str, attention: str | None):
         params = jax.jit(pol.init)(key, obs)
         fn = jax.jit(lambda p, o, k: pol.sample(p, o, k, sampler=sampler, steps=steps))
         return fn, (params, obs, key), f"sample_{preset}_b{batch}_{sampler}{steps}"
-    raise SystemExit(f"--what entry {entry!r}: expected grad:PRESET:B or sample:PRESET:B:SAMPLER:STEPS")
+    raise SystemExit(
+        f"--what entry {entry!r}: expected grad:PRESET:B or sample:PRESET:B:SAMPLER:STEPS"
+    )
 
 
 def profile_entry(entry: str, args) -> dict:
-    fn, fn_args, label = build(entry, args.dtype, args.attention)
+    fn, fn_args, label = build(entry, args.dtype, args.attention, args.set)
     t0 = time.perf_counter()
     compiled = fn.lower(*fn_args).compile()
     compile_s = time.perf_counter() - t0
@@ -208,8 +242,16 @@ def profile_entry(entry: str, args) -> dict:
     wall_ms = 1e3 * (time.perf_counter() - t0) / args.repeats
     events = op_events(load_trace_events(trace_dir), "")
     summary = summarise(events, sources, args.repeats, args.top)
-    summary.update(entry=entry, label=label, compile_s=compile_s, wall_ms_per_call=wall_ms,
-                   matched=sum(e["args"]["hlo_op"] in sources for e in events) / max(len(events), 1))  # fmt: skip
+    for big in glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True):
+        os.remove(big)  # the perfetto / trace.json copies stay for viewing
+    summary.update(
+        entry=entry,
+        label=label,
+        overrides=list(args.set),
+        compile_s=compile_s,
+        wall_ms_per_call=wall_ms,
+        matched=sum(e["args"]["hlo_op"] in sources for e in events) / max(len(events), 1),
+    )
     return summary
 
 
@@ -222,9 +264,16 @@ def format_summary(s: dict) -> str:
         "| source line primitive | ms/call | share |",
         "|---|---|---|",
     ]
-    lines += [f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % |" for r in s["by_source"]]
-    lines += ["", "| HLO op | ms/call | share |", "|---|---|---|"]
-    lines += [f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % |" for r in s["by_op"][:15]]
+    lines += [
+        f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % |"
+        for r in s["by_source"]
+    ]
+    for title, key in (("HLO op", "by_op"), ("kernel", "by_kernel")):
+        lines += ["", f"| {title} | ms/call | share |", "|---|---|---|"]
+        lines += [
+            f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % |"
+            for r in s[key][:15]
+        ]
     return "\n".join(lines)
 
 
@@ -235,18 +284,37 @@ def main(argv=None):
     ap.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model-config override, e.g. --set layer_scan_unroll=0 (repeatable)",
+    )
     ap.add_argument("--out", default="profile")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     device = jax.devices()[0]
-    print(f"# {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, dtype {args.dtype}")
+    flags = os.environ.get("XLA_FLAGS", "")
+    print(
+        f"# {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
+        f"dtype {args.dtype}, overrides {args.set}, XLA_FLAGS {flags!r}"
+    )
     results = []
     for entry in filter(None, args.what.split(",")):
         results.append(profile_entry(entry, args))
         print(format_summary(results[-1]), flush=True)
         with open(os.path.join(args.out, "summary.json"), "w") as f:
-            json.dump({"device": device.device_kind, "jax": jax.__version__, "dtype": args.dtype,
-                       "results": results}, f, indent=2)  # fmt: skip
+            json.dump(
+                {
+                    "device": device.device_kind,
+                    "jax": jax.__version__,
+                    "dtype": args.dtype,
+                    "results": results,
+                },
+                f,
+                indent=2,
+            )
     return results
 
 

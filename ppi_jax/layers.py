@@ -382,8 +382,10 @@ class AttentionStack(nn.Module):
     heads, B=2, L=16; noisy, other jobs running): at 4 layers scan and an
     unrolled Python loop are within noise (forward ~1-2 s, gradient ~2-5 s);
     at 12 layers the scan's forward compile stayed ~1-2.5 s while the loop's
-    grew to ~5-7.5 s, so the layers are scanned. ``remat=True`` recomputes
-    each layer's activations in the backward pass instead of storing them.
+    grew to ~5-7.5 s, so the layers are scanned. ``unroll`` layers run per
+    scan iteration (0 or >= ``num_layers``: the whole stack, no loop); the
+    parameters are the same whatever it is. ``remat=True`` recomputes each
+    layer's activations in the backward pass instead of storing them.
     """
 
     num_layers: int
@@ -394,6 +396,7 @@ class AttentionStack(nn.Module):
     dtype: Dtype | None = None
     attention_implementation: str | None = None
     remat: bool = False
+    unroll: int = 1
 
     @nn.compact
     def __call__(
@@ -415,6 +418,7 @@ class AttentionStack(nn.Module):
             split_rngs={"params": True},
             in_axes=(nn.broadcast, nn.broadcast, nn.broadcast),
             length=self.num_layers,
+            unroll=self.num_layers if self.unroll <= 0 else min(self.unroll, self.num_layers),
         )
         x, _ = scanned(
             self.width,

@@ -144,6 +144,7 @@ def _stack(cfg, n, name):
         num_heads=cfg.num_heads,
         ffn_hidden=cfg.ffn_hidden,
         remat=bool(cfg.remat),
+        unroll=int(cfg.get("layer_scan_unroll", 1)),
         name=name,
         **layer_kwargs(cfg),
     )

@@ -52,6 +52,10 @@ def _base() -> ml_collections.ConfigDict:
     ]
     c.sa_norm = "layer"
     c.remat = False
+    # Layers of an attention stack per iteration of its nn.scan: 1 keeps one while loop of
+    # num_layers iterations; 0 (or >= num_layers) unrolls the stack into straight-line code
+    # (same parameters; no per-iteration loop overhead on a GPU, longer compiles).
+    c.layer_scan_unroll = 1
     c.num_cross_layers = 2
     c.num_stage_layers = 4
     c.num_head_layers = 2

@@ -319,6 +319,7 @@ def test_attention_stack_equals_sequential_blocks():
     assert all(leaf.shape[0] == 3 for leaf in jax.tree.leaves(stacked))
     block = layers.AttentionBlock(D, H, ffn_hidden=16)
     remat = layers.AttentionStack(3, D, H, ffn_hidden=16, remat=True)
+    unrolled = [layers.AttentionStack(3, D, H, ffn_hidden=16, unroll=u) for u in (0, 2)]
 
     @jax.jit
     def run(v):
@@ -327,11 +328,13 @@ def test_attention_stack_equals_sequential_blocks():
         for i in range(3):  # unrolled reference: layer i uses slice i of the stacked params
             layer = jax.tree.map(lambda a, i=i: a[i], v["params"]["layers"]["block"])
             sequential = block.apply({"params": layer}, sequential, x["query_pos"], x["cond"])
-        return stack.apply(v, *args), sequential, remat.apply(v, *args)
+        others = [m.apply(v, *args) for m in [remat, *unrolled]]
+        return stack.apply(v, *args), sequential, others
 
-    got, expected, got_remat = run(variables)
+    got, expected, others = run(variables)
     np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(got_remat), np.asarray(got), atol=1e-6)
+    for other in others:  # remat, fully unrolled, 2 layers per iteration (3 = 2 + 1)
+        np.testing.assert_allclose(np.asarray(other), np.asarray(got), atol=1e-6)
 
 
 def test_attention_block_cross_attention_and_bfloat16():

@@ -1,0 +1,84 @@
+"""FPS, ball query and grouping of the paper's PointNet++ levels, each alone, at training batch.
+
+    python -m experiments.bench_pointnet_ops --batch 4          # CPU (small)
+    python -m experiments.bench_pointnet_ops --batch 64         # an H100
+
+Times (median of ``--repeats`` after a warm-up) of each jitted op alone on
+random clouds of the paper preset's sizes (6144 points -> 3072 centroids,
+r 0.04, 32 neighbours; 3072 -> 1024, r 0.08, 64), so that a profile's
+"encoder" share can be split into its parts. Prints a table, writes JSON.
+A benchmark, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from ppi_jax import pointcloud
+
+LEVELS = ((6144, 3072, 0.04, 32), (3072, 1024, 0.08, 64))
+
+
+def timed(fn, *args, repeats: int) -> float:
+    """Median milliseconds of ``fn(*args)`` after one compile-and-warm-up call."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def bench_level(batch, n, m, radius, k, repeats, fps_impl, chunk):
+    xyz = jax.random.uniform(jax.random.PRNGKey(n), (batch, n, 3)) * 0.6  # a 0.6 m cube
+    fps = jax.jit(lambda p: pointcloud.farthest_point_sample(p, m, implementation=fps_impl))
+    idx = fps(xyz)
+    centers = pointcloud.gather_points(xyz, idx)
+    bq = jax.jit(
+        lambda p, c, ci: pointcloud.ball_query(p, c, radius, k, center_idx=ci, chunk_size=chunk)
+    )
+    nbr = bq(xyz, centers, idx)
+    feats = jax.random.normal(jax.random.PRNGKey(1), (batch, n, 128), jnp.bfloat16)
+    group = jax.jit(lambda f, i: pointcloud.gather_points(f, i.reshape(batch, -1)))
+    return {
+        "batch": batch, "points": n, "centroids": m, "nsample": k, "chunk": chunk,
+        "fps_ms": timed(fps, xyz, repeats=repeats),
+        "ball_query_ms": timed(bq, xyz, centers, idx, repeats=repeats),
+        "gather_128_ms": timed(group, feats, nbr, repeats=repeats),
+    }  # fmt: skip
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--fps", default="auto", choices=["xla", "pallas", "auto"])
+    ap.add_argument("--chunks", default="0", help="comma list of ball-query chunk sizes, 0 = none")
+    ap.add_argument("--out", default="bench_pointnet_ops.json")
+    args = ap.parse_args(argv)
+    fps_impl = args.fps
+    if fps_impl == "auto":
+        fps_impl = "pallas" if jax.default_backend() == "gpu" else "xla"
+    rows = []
+    print(f"# {jax.devices()[0].device_kind}, jax {jax.__version__}, fps {fps_impl}")
+    print("points -> centroids | k | chunk | fps ms | ball query ms | gather (128 ch) ms")
+    for n, m, radius, k in LEVELS:
+        for chunk in (int(c) for c in args.chunks.split(",")):
+            r = bench_level(args.batch, n, m, radius, k, args.repeats, fps_impl, chunk or None)
+            rows.append(r)
+            print(f"{n} -> {m} | {k} | {chunk or '-'} | {r['fps_ms']:.2f} | "
+                  f"{r['ball_query_ms']:.2f} | {r['gather_128_ms']:.2f}", flush=True)  # fmt: skip
+    with open(args.out, "w") as f:
+        json.dump({"device": jax.devices()[0].device_kind, "rows": rows}, f, indent=2)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
