@@ -6,7 +6,9 @@
 Times (median of ``--repeats`` after a warm-up) of each jitted op alone on
 random clouds of the paper preset's sizes (6144 points -> 3072 centroids,
 r 0.04, 32 neighbours; 3072 -> 1024, r 0.08, 64), so that a profile's
-"encoder" share can be split into its parts. Prints a table, writes JSON.
+"encoder" share can be split into its parts. The sort-based ball query that
+``pointcloud.first_true_indices`` replaced runs beside it on the same clouds
+(and must return the same neighbours). Prints a table, writes JSON.
 A benchmark, not a test.
 """
 
@@ -23,6 +25,21 @@ import jax.numpy as jnp
 from ppi_jax import pointcloud
 
 LEVELS = ((6144, 3072, 0.04, 32), (3072, 1024, 0.08, 64))
+
+
+def ball_query_top_k(xyz, centers, center_idx, radius, nsample):
+    """The sort-based ball query (before ``first_true_indices``), for comparison only:
+    slot 0 the centroid, then the first other in-ball points by one ``lax.top_k`` over N."""
+    n = xyz.shape[1]
+    d2 = pointcloud.squared_distances(xyz, centers)
+    point_idx = jnp.arange(n, dtype=jnp.int32)
+    others = (d2 < radius**2) & (point_idx != center_idx[..., None])
+    score = jnp.where(others, (n - point_idx).astype(jnp.float32), -jnp.inf)
+    top = jax.lax.top_k(score, nsample - 1)[1].astype(jnp.int32)
+    count = jnp.sum(others, axis=-1)
+    center = center_idx[..., None].astype(jnp.int32)
+    rest = jnp.where(jnp.arange(nsample - 1) < count[..., None], top, center)
+    return jnp.concatenate([center, rest], axis=-1)
 
 
 def timed(fn, *args, repeats: int) -> float:
@@ -45,12 +62,16 @@ def bench_level(batch, n, m, radius, k, repeats, fps_impl, chunk):
         lambda p, c, ci: pointcloud.ball_query(p, c, radius, k, center_idx=ci, chunk_size=chunk)
     )
     nbr = bq(xyz, centers, idx)
+    old = jax.jit(lambda p, c, ci: ball_query_top_k(p, c, ci, radius, k))
+    if not bool(jnp.all(old(xyz, centers, idx) == nbr)):
+        raise AssertionError("ball_query and the top_k version disagree")
     feats = jax.random.normal(jax.random.PRNGKey(1), (batch, n, 128), jnp.bfloat16)
     group = jax.jit(lambda f, i: pointcloud.gather_points(f, i.reshape(batch, -1)))
     return {
         "batch": batch, "points": n, "centroids": m, "nsample": k, "chunk": chunk,
         "fps_ms": timed(fps, xyz, repeats=repeats),
         "ball_query_ms": timed(bq, xyz, centers, idx, repeats=repeats),
+        "ball_query_top_k_ms": timed(old, xyz, centers, idx, repeats=repeats),
         "gather_128_ms": timed(group, feats, nbr, repeats=repeats),
     }  # fmt: skip
 
@@ -68,13 +89,17 @@ def main(argv=None):
         fps_impl = "pallas" if jax.default_backend() == "gpu" else "xla"
     rows = []
     print(f"# {jax.devices()[0].device_kind}, jax {jax.__version__}, fps {fps_impl}")
-    print("points -> centroids | k | chunk | fps ms | ball query ms | gather (128 ch) ms")
+    print(
+        "points -> centroids | k | chunk | fps ms | ball query ms | top_k version ms "
+        "| gather (128 ch) ms"
+    )
     for n, m, radius, k in LEVELS:
         for chunk in (int(c) for c in args.chunks.split(",")):
             r = bench_level(args.batch, n, m, radius, k, args.repeats, fps_impl, chunk or None)
             rows.append(r)
             print(f"{n} -> {m} | {k} | {chunk or '-'} | {r['fps_ms']:.2f} | "
-                  f"{r['ball_query_ms']:.2f} | {r['gather_128_ms']:.2f}", flush=True)  # fmt: skip
+                  f"{r['ball_query_ms']:.2f} | {r['ball_query_top_k_ms']:.2f} | "
+                  f"{r['gather_128_ms']:.2f}", flush=True)  # fmt: skip
     with open(args.out, "w") as f:
         json.dump({"device": jax.devices()[0].device_kind, "rows": rows}, f, indent=2)
     return rows

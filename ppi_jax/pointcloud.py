@@ -238,6 +238,64 @@ def _pad_last(x: jnp.ndarray, size: int) -> jnp.ndarray:
     return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, extra)])
 
 
+_WORD = 32  # mask bits packed per uint32 word by first_true_indices
+
+
+def _select_bit(word: jnp.ndarray, rank: jnp.ndarray) -> jnp.ndarray:
+    """Position of the ``rank``-th (0-based) set bit of each uint32 ``word``.
+
+    A binary search over halves of the word: five population counts. Only
+    meaningful where ``rank < popcount(word)``.
+    """
+    pos = jnp.zeros(word.shape, jnp.uint32)
+    rank = rank.astype(jnp.int32)
+    for width in (16, 8, 4, 2, 1):
+        low = lax.population_count((word >> pos) & jnp.uint32((1 << width) - 1))
+        high = rank >= low.astype(jnp.int32)
+        rank = jnp.where(high, rank - low.astype(jnp.int32), rank)
+        pos = jnp.where(high, pos + jnp.uint32(width), pos)
+    return pos.astype(jnp.int32)
+
+
+def first_true_indices(mask: jnp.ndarray, k: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Indices of the first ``k`` True entries of each row, in order, without a sort.
+
+    The mask is packed into 32-bit words (one fused reduction), the words'
+    population counts are prefix-summed, each slot ``s`` finds the word that
+    holds the row's ``s``-th True entry by counting the words that end before
+    it, and the bit inside that word by a binary search of population counts.
+    Work and memory are ``O(N / 32 * k)`` per row after the packing pass;
+    ``lax.top_k`` over the whole row (the obvious way) sorts ``N`` keys per
+    row, which at the paper's first PointNet++ level (6144 points x 3072
+    centroids x batch 64) is most of a training step on a GPU.
+
+    Args:
+      mask: (..., N) bool.
+      k: slots per row (static, >= 1).
+    Returns:
+      (idx, count): idx (..., k) int32, the index of the s-th True entry in
+      slot s for s < count and 0 elsewhere; count (...,) int32, the number of
+      True entries of the row (not capped at k).
+    """
+    n = mask.shape[-1]
+    num_words = -(-n // _WORD)
+    mask = jnp.pad(mask, [(0, 0)] * (mask.ndim - 1) + [(0, num_words * _WORD - n)])
+    bits = mask.reshape(mask.shape[:-1] + (num_words, _WORD)).astype(jnp.uint32)
+    words = jnp.sum(bits << jnp.arange(_WORD, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
+    counts = lax.population_count(words).astype(jnp.int32)  # (..., W)
+    ends = lax.associative_scan(jnp.add, counts, axis=counts.ndim - 1)  # inclusive
+    total = ends[..., -1]
+    slots = jnp.arange(k, dtype=jnp.int32)
+    # Word holding slot s: the number of words whose running count ends at or before s.
+    word_of = jnp.sum(ends[..., None, :] <= slots[:, None], axis=-1, dtype=jnp.int32)
+    word_of = jnp.minimum(word_of, num_words - 1)
+    word = jnp.take_along_axis(words, word_of, axis=-1)
+    before = jnp.take_along_axis(ends - counts, word_of, axis=-1)
+    idx = word_of * _WORD + _select_bit(word, slots - before)
+    found = slots < total[..., None]
+    return jnp.where(found, idx, 0), total
+
+
 def _ball_query_block(xyz, centers, center_idx, valid, radius_sq, nsample):
     """Ball query for one block of centres; see :func:`ball_query`.
 
@@ -248,31 +306,20 @@ def _ball_query_block(xyz, centers, center_idx, valid, radius_sq, nsample):
     d2 = squared_distances(xyz, centers)
     point_idx = jnp.arange(n, dtype=jnp.int32)
     in_ball = (d2 < radius_sq) & valid[:, None, :]
-    # Index score: in-ball points score N - n >= 1, so top_k lists them in index
-    # order. It is float so that, without center_idx, points outside the ball can
-    # score -1 - d2 < 0: if the ball is empty, slot 0 becomes the nearest point.
-    index_score = (n - point_idx).astype(jnp.float32)
+    slot = jnp.arange(nsample, dtype=jnp.int32)
     if center_idx is None:
-        outside = jnp.where(valid[:, None, :], -1.0 - d2, _NEG)
-        score = jnp.where(in_ball, index_score, outside)
-        k = min(nsample, n)
-        top = _pad_last(lax.top_k(score, k)[1].astype(jnp.int32), nsample)
-        count = jnp.sum(in_ball, axis=-1, dtype=jnp.int32)
-        slot = jnp.arange(nsample, dtype=jnp.int32)
-        # Pad with the first found index (or the nearest point if none found).
-        return jnp.where(slot < count[..., None], top, top[..., :1])
+        first, count = first_true_indices(in_ball, nsample)
+        # An empty ball gives the nearest valid point (index 0 if none is valid).
+        nearest = jnp.argmin(jnp.where(valid[:, None, :], d2, jnp.inf), axis=-1)
+        fallback = jnp.where(count > 0, first[..., 0], nearest.astype(jnp.int32))
+        return jnp.where(slot < count[..., None], first, fallback[..., None])
 
-    is_center = point_idx == center_idx[..., None]
-    others = in_ball & ~is_center
-    if nsample == 1:
-        return center_idx[..., None].astype(jnp.int32)
-    k = min(nsample - 1, n)
-    score = jnp.where(others, index_score, _NEG)
-    top = _pad_last(lax.top_k(score, k)[1].astype(jnp.int32), nsample - 1)
-    count = jnp.sum(others, axis=-1, dtype=jnp.int32)
-    slot = jnp.arange(nsample - 1, dtype=jnp.int32)
     center = center_idx[..., None].astype(jnp.int32)
-    rest = jnp.where(slot < count[..., None], top, center)
+    if nsample == 1:
+        return center
+    others = in_ball & (point_idx != center)
+    rest, count = first_true_indices(others, nsample - 1)
+    rest = jnp.where(slot[:-1] < count[..., None], rest, center)
     return jnp.concatenate([center, rest], axis=-1)
 
 
@@ -325,12 +372,11 @@ def ball_query(
     Invalid points (``valid`` False) are never returned (except as fallback when a
     cloud has no valid point at all, or via ``center_idx``).
 
-    Memory: the work is (B, Mc, N) per block of ``Mc`` centres (all ``M`` at once
-    when ``chunk_size`` is None): one float32 score array feeding ``lax.top_k``
-    (distances, masks and scores fuse into it), i.e. ``4 B Mc N`` bytes. For the
-    paper's first level at batch 64 (M=3072, N=6144) that is 4.8 GB; pass e.g.
-    ``chunk_size=512`` to bound it to 0.8 GB at the cost of a sequential loop over
-    ``M / chunk_size`` blocks.
+    Cost: distances, radius test and bit packing fuse into one pass over the
+    (B, M, N) pairs that writes (B, M, N / 32) uint32 words; the neighbours are
+    then read off the words (:func:`first_true_indices`), with no sort over N.
+    ``chunk_size`` bounds the work arrays to blocks of centres processed in a
+    sequential loop, for clouds where even the words do not fit.
 
     Args:
       xyz: (B, N, 3) points.

@@ -202,6 +202,26 @@ def test_fps_vmap_over_extra_axis():
 # ball_query, group_points, knn
 
 
+@pytest.mark.parametrize(
+    "n,k,density", [(40, 5, 0.3), (64, 31, 0.5), (97, 120, 0.9), (200, 7, 0.02), (33, 33, 1.0)]
+)
+def test_first_true_indices_matches_numpy(n, k, density):
+    # Rows of many densities (incl. empty and full), N not a multiple of 32, k > N.
+    rng = np.random.default_rng(n + k)
+    mask = rng.uniform(size=(3, 11, n)) < rng.uniform(0, 2 * density, size=(3, 11, 1))
+    mask[0, 0] = False
+    mask[0, 1] = True
+    idx, count = jax.jit(pc.first_true_indices, static_argnums=1)(jnp.asarray(mask), k)
+    idx, count = np.asarray(idx), np.asarray(count)
+    assert idx.shape == (3, 11, k) and idx.dtype == np.int32
+    for row in np.ndindex(3, 11):
+        where = np.flatnonzero(mask[row])
+        assert count[row] == len(where)
+        expected = np.zeros(k, np.int32)
+        expected[: min(k, len(where))] = where[:k]
+        np.testing.assert_array_equal(idx[row], expected)
+
+
 def _ball_case():
     xyz = random_cloud(8, 2, 40)
     centers = np.concatenate([xyz[:, :6], random_cloud(9, 2, 3, scale=3.0)], axis=1)
