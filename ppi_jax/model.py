@@ -31,7 +31,8 @@ Forward pass (REFERENCE.md section 2):
 Heads: a position head (``num_head_layers`` self-attention layers over the
 stage's sequence, then per-arm MLPs to 3 noise values + 1 openness logit) and
 a rotation head (same, to 4 noise values), shared between the keypose and the
-continuous stage. Their attention layers are shared by the two arms; the final
+continuous stage, and computed together (``PoseHeads``: separate parameters,
+one batched pass). Their attention layers are shared by the two arms; the final
 MLPs are per arm, so "shared between keypose and continuous tokens of the same
 arm" holds.
 
@@ -66,39 +67,49 @@ class MLP(nn.Module):
 
 
 class PerArmMLP(nn.Module):
-    """Two-layer MLP with separate weights for the two arms.
+    """Two-layer MLPs with separate weights for each head and each arm.
 
-    x: (B, 2, L, D) -> (B, 2, L, out).
+    x: (Hd, B, 2, L, D) -> (Hd, B, 2, L, out), Hd = ``num_heads`` (one weight
+    set per head and arm; the heads run as one batched computation).
     """
 
     hidden: int
     out: int
+    num_heads: int = 1
 
     @nn.compact
     def __call__(self, x):
         d = x.shape[-1]
         init = nn.initializers.lecun_normal()
-        w1 = self.param(
-            "w1", lambda k: jax.vmap(lambda kk: init(kk, (d, self.hidden)))(jax.random.split(k, 2))
-        )
-        b1 = self.param("b1", nn.initializers.zeros, (2, self.hidden))
-        w2 = self.param(
-            "w2",
-            lambda k: jax.vmap(lambda kk: init(kk, (self.hidden, self.out)))(
-                jax.random.split(k, 2)
-            ),
-        )
-        b2 = self.param("b2", nn.initializers.zeros, (2, self.out))
-        h = jnp.einsum("bald,adh->balh", x, w1) + b1[None, :, None]
+
+        def stacked(shape):
+            def make(key):
+                keys = jax.random.split(key, self.num_heads * 2)
+                return jax.vmap(lambda k: init(k, shape))(keys).reshape((self.num_heads, 2) + shape)
+
+            return make
+
+        w1 = self.param("w1", stacked((d, self.hidden)))
+        b1 = self.param("b1", nn.initializers.zeros, (self.num_heads, 2, self.hidden))
+        w2 = self.param("w2", stacked((self.hidden, self.out)))
+        b2 = self.param("b2", nn.initializers.zeros, (self.num_heads, 2, self.out))
+        h = jnp.einsum("nbald,nadh->nbalh", x, w1) + b1[:, None, :, None]
         h = nn.relu(h)
-        return jnp.einsum("balh,aho->balo", h, w2) + b2[None, :, None]
+        return jnp.einsum("nbalh,naho->nbalo", h, w2) + b2[:, None, :, None]
 
 
-class PoseHead(nn.Module):
-    """Self-attention over a stage's sequence, then per-arm MLPs on arm tokens.
+class PoseHeads(nn.Module):
+    """The position and the rotation head, evaluated together as one batched pair.
+
+    Each head: ``num_layers`` self-attention layers over the stage's sequence,
+    then per-arm MLPs on the arm tokens. The two heads have separate
+    parameters (stacked on a leading axis of 2) but identical inputs, so
+    running them under one ``nn.vmap`` halves the number of GPU kernels they
+    launch (each does twice the work), which matters at batch 1 where a
+    denoising step is bound by kernel launches, not by arithmetic.
 
     seq: (B, L, D) whose first 2*T rows are the arm tokens (left T, right T).
-    Returns (B, 2, T, out).
+    Returns (2, B, 2, T, out): index 0 the position head, 1 the rotation head.
     """
 
     num_layers: int
@@ -110,8 +121,17 @@ class PoseHead(nn.Module):
 
     @nn.compact
     def __call__(self, seq, seq_pos, cond, tokens_per_arm: int):
+        b = seq.shape[0]
         if self.num_layers > 0:
-            seq = layers.AttentionStack(
+            pair = nn.vmap(
+                layers.AttentionStack,
+                variable_axes={"params": 0, "intermediates": 0},
+                split_rngs={"params": True},
+                in_axes=None,
+                out_axes=0,
+                axis_size=2,
+            )
+            seqs = pair(
                 num_layers=self.num_layers,
                 width=self.width,
                 num_heads=self.num_heads,
@@ -119,9 +139,12 @@ class PoseHead(nn.Module):
                 name="attn",
                 **(self.layer_kwargs or {}),
             )(seq, seq_pos, cond)
-        b = seq.shape[0]
-        arm_tokens = seq[:, : 2 * tokens_per_arm].reshape(b, 2, tokens_per_arm, self.width)
-        return PerArmMLP(self.width, self.out, name="mlp")(arm_tokens.astype(jnp.float32))
+        else:
+            seqs = jnp.broadcast_to(seq, (2,) + seq.shape)
+        arm_tokens = seqs[:, :, : 2 * tokens_per_arm].reshape(2, b, 2, tokens_per_arm, self.width)
+        return PerArmMLP(self.width, self.out, num_heads=2, name="mlp")(
+            arm_tokens.astype(jnp.float32)
+        )
 
 
 def compute_dtype(cfg):
@@ -192,13 +215,12 @@ class PPIDenoiser(nn.Module):
             self.lang_cross = layers.RelativeAttention(
                 width=d, num_heads=cfg.num_heads, name="lang_cross", **layer_kwargs(cfg)
             )
-            lk = layer_kwargs(cfg)
-            self.pos_head = PoseHead(
-                cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4, lk, name="pos_head"
-            )
-            self.rot_head = PoseHead(
-                cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4, lk, name="rot_head"
-            )
+            self.pose_heads = PoseHeads(
+                cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4,
+                dict(layer_kwargs(cfg), unroll=int(cfg.get("layer_scan_unroll", 1)),
+                     remat=bool(cfg.remat)),
+                name="pose_heads",
+            )  # fmt: skip
         if self.use_pointflow:
             self.query_mlp = MLP((d, d), name="query_mlp")
             self.pointflow_stage = _stack(cfg, cfg.num_stage_layers, "pointflow_stage")
@@ -256,8 +278,7 @@ class PPIDenoiser(nn.Module):
         return tok.reshape(b, 2 * t, d), noisy[..., :3].reshape(b, 2 * t, 3)
 
     def _heads(self, seq, pos, cond, tokens_per_arm):
-        p = self.pos_head(seq, pos, cond, tokens_per_arm)
-        r = self.rot_head(seq, pos, cond, tokens_per_arm)
+        p, r = self.pose_heads(seq, pos, cond, tokens_per_arm)
         return p[..., :3], r, p[..., 3]
 
     def denoise(self, ctx, t, noisy_keyposes=None, noisy_actions=None):

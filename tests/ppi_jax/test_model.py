@@ -117,7 +117,7 @@ def test_continuous_loss_has_no_gradient_into_interface_stages(full):
         norm = optax.tree.norm(g[name])
         assert float(norm) == 0.0, f"continuous loss leaks gradient into {name}: {norm}"
     # Shared parts do receive gradient from the continuous loss.
-    for name in ("continuous_stage", "pos_head", "traj_encoder", "cloud_cross_0"):
+    for name in ("continuous_stage", "pose_heads", "traj_encoder", "cloud_cross_0"):
         assert float(optax.tree.norm(g[name])) > 0.0, name
     # The keypose loss trains the keypose and pointflow stages (the check is not vacuous).
     assert float(optax.tree.norm(gk["keypose_stage"])) > 0.0
@@ -263,3 +263,43 @@ def test_pallas_fps_gives_the_same_loss_and_gradients():
     assert results["xla"][0] == results["pallas"][0]
     for a, b in zip(results["xla"][1], results["pallas"][1], strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_pose_heads_equal_two_separate_heads():
+    # PoseHeads runs the position and rotation heads as one vmapped pair; each must equal
+    # its own AttentionStack + per-arm MLP on its slice of the stacked parameters.
+    from ppi_jax import layers
+    from ppi_jax.model import PoseHeads
+
+    b, t, length, d = 2, 3, 9, 24
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    seq = jax.random.normal(keys[0], (b, length, d))
+    pos = jax.random.normal(keys[1], (b, length, 3))
+    cond = jax.random.normal(keys[2], (b, d))
+    heads = PoseHeads(2, d, 4, 16, 4)
+    params = heads.init(keys[3], seq, pos, cond, t)["params"]
+    # AdaLN starts as the identity (zero init): perturb every parameter so it matters.
+    leaves, tree = jax.tree.flatten(params)
+    noise = jax.random.split(jax.random.PRNGKey(4), len(leaves))
+    params = jax.tree.unflatten(
+        tree, [x + 0.1 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise, strict=True)]
+    )
+    stack = layers.AttentionStack(2, d, 4, 16)
+
+    @jax.jit
+    def run(p):
+        got = heads.apply({"params": p}, seq, pos, cond, t)
+        expected = []
+        for n in range(2):
+            attn = jax.tree.map(lambda a, n=n: a[n], p["attn"])
+            out = stack.apply({"params": attn}, seq, pos, cond)
+            arm = out[:, : 2 * t].reshape(b, 2, t, d)
+            mlp = jax.tree.map(lambda a, n=n: a[n], p["mlp"])
+            h = jax.nn.relu(jnp.einsum("bald,adh->balh", arm, mlp["w1"]) + mlp["b1"][None, :, None])
+            expected.append(jnp.einsum("balh,aho->balo", h, mlp["w2"]) + mlp["b2"][None, :, None])
+        return got, jnp.stack(expected)
+
+    got, expected = run(params)
+    assert got.shape == (2, b, 2, t, 4)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-5, atol=1e-5)
+    assert float(jnp.max(jnp.abs(got[0] - got[1]))) > 1e-2  # two distinct heads
