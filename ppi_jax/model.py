@@ -51,18 +51,35 @@ import jax.numpy as jnp
 
 from ppi_jax import layers, pointnet2, presets
 
+ACTIVATIONS = {"gelu": nn.gelu, "relu": nn.relu}
+
+
+def activation_fn(name: str):
+    """``model.mlp_activation`` -> the function; unknown names raise."""
+    if name not in ACTIVATIONS:
+        raise ValueError(f"model.mlp_activation={name!r}: expected one of {sorted(ACTIVATIONS)}")
+    return ACTIVATIONS[name]
+
 
 class MLP(nn.Module):
-    """Dense -> ReLU -> ... -> Dense. x: (..., C) -> (..., features[-1])."""
+    """Dense -> activation -> ... -> Dense. x: (..., C) -> (..., features[-1]).
+
+    GELU by default: with ReLU the pointflow head's hidden layer was seen to die
+    entirely early in training (every unit <= 0 on every input after ~100 steps
+    of the ``cpu`` preset at learning rate 1e-3, seed 0), which freezes the
+    predicted pointflow at a constant offset for the rest of the run.
+    """
 
     features: Sequence[int]
+    activation: str = "gelu"
 
     @nn.compact
     def __call__(self, x):
+        act = activation_fn(self.activation)
         for i, f in enumerate(self.features):
             x = nn.Dense(f, name=f"dense_{i}")(x)
             if i < len(self.features) - 1:
-                x = nn.relu(x)
+                x = act(x)
         return x
 
 
@@ -76,6 +93,7 @@ class PerArmMLP(nn.Module):
     hidden: int
     out: int
     num_heads: int = 1
+    activation: str = "gelu"
 
     @nn.compact
     def __call__(self, x):
@@ -94,7 +112,7 @@ class PerArmMLP(nn.Module):
         w2 = self.param("w2", stacked((self.hidden, self.out)))
         b2 = self.param("b2", nn.initializers.zeros, (self.num_heads, 2, self.out))
         h = jnp.einsum("nbald,nadh->nbalh", x, w1) + b1[:, None, :, None]
-        h = nn.relu(h)
+        h = activation_fn(self.activation)(h)
         return jnp.einsum("nbalh,naho->nbalo", h, w2) + b2[:, None, :, None]
 
 
@@ -118,6 +136,7 @@ class PoseHeads(nn.Module):
     ffn_hidden: int
     out: int
     layer_kwargs: dict | None = None
+    activation: str = "gelu"
 
     @nn.compact
     def __call__(self, seq, seq_pos, cond, tokens_per_arm: int):
@@ -142,7 +161,7 @@ class PoseHeads(nn.Module):
         else:
             seqs = jnp.broadcast_to(seq, (2,) + seq.shape)
         arm_tokens = seqs[:, :, : 2 * tokens_per_arm].reshape(2, b, 2, tokens_per_arm, self.width)
-        return PerArmMLP(self.width, self.out, num_heads=2, name="mlp")(
+        return PerArmMLP(self.width, self.out, num_heads=2, activation=self.activation, name="mlp")(
             arm_tokens.astype(jnp.float32)
         )
 
@@ -187,7 +206,8 @@ class PPIDenoiser(nn.Module):
         cfg = self.cfg
         self.use_pointflow, self.use_keypose, self.use_continuous = presets.stages(cfg)
         d = cfg.width
-        self.cloud_mlp = MLP((d, d), name="cloud_mlp")
+        act = cfg.get("mlp_activation", "gelu")
+        self.cloud_mlp = MLP((d, d), activation=act, name="cloud_mlp")
         self.scene_encoder = pointnet2.PointNet2Encoder(
             levels=tuple(dict(v) for v in cfg.sa_levels),
             norm=cfg.sa_norm,
@@ -196,9 +216,9 @@ class PPIDenoiser(nn.Module):
             dtype=compute_dtype(cfg),
             name="pointnet2",
         )
-        self.state_mlp = MLP((cfg.state_hidden, d), name="state_mlp")
-        self.lang_mlp = MLP((d, d), name="lang_mlp")
-        self.step_mlp = MLP((d, d), name="step_mlp")
+        self.state_mlp = MLP((cfg.state_hidden, d), activation=act, name="state_mlp")
+        self.lang_mlp = MLP((d, d), activation=act, name="lang_mlp")
+        self.step_mlp = MLP((d, d), activation=act, name="step_mlp")
         self.traj_encoder = nn.Dense(d, name="traj_encoder")
         self.arm_embedding = self.param("arm_embedding", nn.initializers.normal(0.02), (2, d))
         self.cross_layers = [
@@ -219,12 +239,15 @@ class PPIDenoiser(nn.Module):
                 cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4,
                 dict(layer_kwargs(cfg), unroll=int(cfg.get("layer_scan_unroll", 1)),
                      remat=bool(cfg.remat)),
+                activation=act,
                 name="pose_heads",
             )  # fmt: skip
         if self.use_pointflow:
-            self.query_mlp = MLP((d, d), name="query_mlp")
+            self.query_mlp = MLP((d, d), activation=act, name="query_mlp")
             self.pointflow_stage = _stack(cfg, cfg.num_stage_layers, "pointflow_stage")
-            self.pointflow_head = MLP((d, 3 * cfg.num_keyposes), name="pointflow_head")
+            self.pointflow_head = MLP(
+                (d, 3 * cfg.num_keyposes), activation=act, name="pointflow_head"
+            )
         if self.use_keypose:
             self.keypose_stage = _stack(cfg, cfg.num_stage_layers, "keypose_stage")
         if self.use_continuous:

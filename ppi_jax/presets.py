@@ -51,6 +51,9 @@ def _base() -> ml_collections.ConfigDict:
         dict(num_centroids=1024, radius=0.08, nsample=64, mlp=(128, 128, 288)),
     ]
     c.sa_norm = "layer"
+    # Activation of the token-encoder and output-head MLPs ("gelu" | "relu"); the attention
+    # blocks' feed-forward and PointNet++ keep ReLU. ReLU heads can die (model.MLP).
+    c.mlp_activation = "gelu"
     c.remat = False
     # Layers of an attention stack per iteration of its nn.scan: 1 keeps one while loop of
     # num_layers iterations; 0 (or >= num_layers) unrolls the stack into straight-line code
@@ -135,6 +138,11 @@ def validate(cfg) -> None:
     """Raises ValueError naming the field when a model config is inconsistent."""
     if cfg.variant not in VARIANTS:
         raise ValueError(f"model.variant={cfg.variant!r}; valid: {tuple(VARIANTS)}")
+    if cfg.get("mlp_activation", "gelu") not in ("gelu", "relu"):
+        raise ValueError(f"model.mlp_activation={cfg.mlp_activation!r}; valid: ('gelu', 'relu')")
+    unroll = cfg.get("layer_scan_unroll", 1)
+    if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 0:
+        raise ValueError(f"model.layer_scan_unroll={unroll!r} must be an int >= 0 (0 = all layers)")
     if cfg.width % cfg.num_heads:
         raise ValueError(f"model.width={cfg.width} is not divisible by num_heads={cfg.num_heads}")
     if cfg.width % 6:

@@ -225,6 +225,12 @@ def test_bad_configs_raise():
     c.num_heads = 5
     with pytest.raises(ValueError, match="divisible by num_heads"):
         presets.validate(c)
+    for key, value, match in (("mlp_activation", "tanh", "mlp_activation"),
+                              ("layer_scan_unroll", -1, "layer_scan_unroll")):  # fmt: skip
+        c = presets.model_config("cpu")
+        c[key] = value
+        with pytest.raises(ValueError, match=match):
+            presets.validate(c)
 
 
 def test_paper_preset_parameter_count_is_close_to_the_authors():
@@ -295,7 +301,7 @@ def test_pose_heads_equal_two_separate_heads():
             out = stack.apply({"params": attn}, seq, pos, cond)
             arm = out[:, : 2 * t].reshape(b, 2, t, d)
             mlp = jax.tree.map(lambda a, n=n: a[n], p["mlp"])
-            h = jax.nn.relu(jnp.einsum("bald,adh->balh", arm, mlp["w1"]) + mlp["b1"][None, :, None])
+            h = jax.nn.gelu(jnp.einsum("bald,adh->balh", arm, mlp["w1"]) + mlp["b1"][None, :, None])
             expected.append(jnp.einsum("balh,aho->balo", h, mlp["w2"]) + mlp["b2"][None, :, None])
         return got, jnp.stack(expected)
 
