@@ -1,0 +1,59 @@
+"""profile_step's trace bookkeeping: interval union, HLO source lines, summaries."""
+
+import inspect
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from experiments import profile_step as ps
+
+
+def _sine_then_double(x):
+    y = jnp.sin(x)  # the line hlo_sources must name
+    return y * 2.0
+
+
+def test_busy_us_is_the_union_of_intervals():
+    events = [
+        {"ts": 0, "dur": 10},
+        {"ts": 5, "dur": 10},
+        {"ts": 30, "dur": 5},
+        {"ts": 31, "dur": 1},
+    ]
+    assert ps.busy_us(events) == 20.0  # [0, 15] and [30, 35]
+    assert ps.busy_us([]) == 0.0
+
+
+def test_hlo_sources_name_the_python_line():
+    text = jax.jit(_sine_then_double).lower(jnp.ones(4)).compile().as_text()
+    sources = ps.hlo_sources(text)
+    lines = {m.get("where") for m in sources.values()}
+    src, first = inspect.getsourcelines(_sine_then_double)
+    sin_line = first + next(i for i, s in enumerate(src) if "jnp.sin" in s)
+    assert f"test_profile_step.py:{sin_line}" in lines
+
+
+def test_summarise_sums_by_source_and_op():
+    sources = {"f.1": {"where": "a.py:3", "op_name": "jit(f)/mul"}, "f.2": {"where": "b.py:9"}}
+    events = [
+        {"name": "k1", "ts": 0, "dur": 30, "args": {"hlo_op": "f.1"}},
+        {"name": "k1", "ts": 40, "dur": 10, "args": {"hlo_op": "f.1"}},
+        {"name": "k2", "ts": 50, "dur": 60, "args": {"hlo_op": "f.2"}},
+    ]
+    s = ps.summarise(events, sources, calls=2, top=5)
+    assert s["kernels_per_call"] == 1.5
+    assert s["kernel_ms_per_call"] == pytest.approx(0.05)
+    assert s["by_source"][0] == {"name": "b.py:9", "ms_per_call": 0.03, "share": 0.6}
+    assert s["by_source"][1]["name"] == "a.py:3 mul"
+    assert s["by_op"][1] == {"name": "f.1", "ms_per_call": 0.02, "share": 0.4}
+
+
+def test_overrides_parse_json_and_reject_unknown_keys():
+    from ppi_jax import presets
+
+    cfg = presets.model_config("cpu")
+    ps.apply_overrides(cfg, ["layer_scan_unroll=0", "mlp_activation=relu"])
+    assert cfg.layer_scan_unroll == 0 and cfg.mlp_activation == "relu"
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        ps.apply_overrides(cfg, ["no_such_key=1"])
