@@ -57,8 +57,10 @@ def _base() -> ml_collections.ConfigDict:
     c.remat = False
     # Layers of an attention stack per iteration of its nn.scan: 1 keeps one while loop of
     # num_layers iterations; 0 (or >= num_layers) unrolls the stack into straight-line code
-    # (same parameters; no per-iteration loop overhead on a GPU, longer compiles).
-    c.layer_scan_unroll = 1
+    # (same parameters). Unrolled: paper DDIM 20 at batch 1 on an H100 34.8 ms instead of
+    # 38.7 ms (compile 25.4 s vs 24.8 s); paper loss-gradient compile on the 2-core CPU
+    # 22.2 s vs 20.6 s (README, session 5).
+    c.layer_scan_unroll = 0
     c.num_cross_layers = 2
     c.num_stage_layers = 4
     c.num_head_layers = 2
