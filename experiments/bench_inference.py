@@ -28,7 +28,7 @@ import time
 import jax
 import numpy as np
 
-from experiments.profile_step import apply_overrides
+from experiments.profile_step import add_override_flag, apply_overrides
 from ppi_jax import policy as policy_lib
 from ppi_jax import presets
 
@@ -114,13 +114,7 @@ def main(argv=None):
         choices=["xla", "pallas", "auto"],
         help="farthest point sampling implementation (model.fps_implementation)",
     )
-    ap.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="model-config override, e.g. --set layer_scan_unroll=0 (repeatable)",
-    )
+    add_override_flag(ap)
     ap.add_argument("--out", default="bench_inference.json")
     args = ap.parse_args(argv)
     backend = jax.default_backend()

@@ -195,6 +195,17 @@ def apply_overrides(cfg, overrides: list[str]) -> None:
             cfg[key] = value
 
 
+def add_override_flag(parser: argparse.ArgumentParser) -> None:
+    """``--set KEY=VALUE`` (repeatable), read by :func:`apply_overrides`."""
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model-config override, e.g. --set layer_scan_unroll=1 (repeatable)",
+    )
+
+
 def build(entry: str, dtype: str, attention: str | None, overrides: list[str] = ()):
     """(jitted fn, args, label) for one ``--what`` entry."""
     parts = entry.split(":")
@@ -284,13 +295,7 @@ def main(argv=None):
     ap.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--top", type=int, default=25)
-    ap.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="model-config override, e.g. --set layer_scan_unroll=0 (repeatable)",
-    )
+    add_override_flag(ap)
     ap.add_argument("--out", default="profile")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)

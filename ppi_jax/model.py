@@ -51,13 +51,15 @@ import jax.numpy as jnp
 
 from ppi_jax import layers, pointnet2, presets
 
-ACTIVATIONS = {"gelu": nn.gelu, "relu": nn.relu}
+ACTIVATIONS = {name: getattr(nn, name) for name in presets.MLP_ACTIVATIONS}
 
 
 def activation_fn(name: str):
     """``model.mlp_activation`` -> the function; unknown names raise."""
     if name not in ACTIVATIONS:
-        raise ValueError(f"model.mlp_activation={name!r}: expected one of {sorted(ACTIVATIONS)}")
+        raise ValueError(
+            f"model.mlp_activation={name!r}: expected one of {presets.MLP_ACTIVATIONS}"
+        )
     return ACTIVATIONS[name]
 
 
@@ -172,10 +174,17 @@ def compute_dtype(cfg):
 
 
 def layer_kwargs(cfg) -> dict:
-    """dtype / attention kernel / remat settings shared by every attention layer."""
+    """dtype / attention kernel settings shared by every attention layer."""
     return dict(
         dtype=compute_dtype(cfg),
         attention_implementation=cfg.get("attention_implementation") or None,
+    )
+
+
+def stack_kwargs(cfg) -> dict:
+    """``layer_kwargs`` plus the settings only attention stacks take (remat, scan unroll)."""
+    return dict(
+        layer_kwargs(cfg), remat=bool(cfg.remat), unroll=int(cfg.get("layer_scan_unroll", 1))
     )
 
 
@@ -185,10 +194,8 @@ def _stack(cfg, n, name):
         width=cfg.width,
         num_heads=cfg.num_heads,
         ffn_hidden=cfg.ffn_hidden,
-        remat=bool(cfg.remat),
-        unroll=int(cfg.get("layer_scan_unroll", 1)),
         name=name,
-        **layer_kwargs(cfg),
+        **stack_kwargs(cfg),
     )
 
 
@@ -236,11 +243,8 @@ class PPIDenoiser(nn.Module):
                 width=d, num_heads=cfg.num_heads, name="lang_cross", **layer_kwargs(cfg)
             )
             self.pose_heads = PoseHeads(
-                cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4,
-                dict(layer_kwargs(cfg), unroll=int(cfg.get("layer_scan_unroll", 1)),
-                     remat=bool(cfg.remat)),
-                activation=act,
-                name="pose_heads",
+                cfg.num_head_layers, d, cfg.num_heads, cfg.ffn_hidden, 4, stack_kwargs(cfg),
+                activation=act, name="pose_heads",
             )  # fmt: skip
         if self.use_pointflow:
             self.query_mlp = MLP((d, d), activation=act, name="query_mlp")

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-# Scores of points that must never win a top_k / argmax against real candidates.
+# Scores of points that must never win a top_k against real candidates.
 _NEG = -jnp.inf
 
 
@@ -228,14 +228,6 @@ def farthest_point_sample(
         unroll=min(unroll, max(num_samples - 1, 1)),
     )
     return indices
-
-
-def _pad_last(x: jnp.ndarray, size: int) -> jnp.ndarray:
-    """Zero-pad the last axis of ``x`` up to ``size`` (no-op if already there)."""
-    extra = size - x.shape[-1]
-    if extra <= 0:
-        return x
-    return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, extra)])
 
 
 _WORD = 32  # mask bits packed per uint32 word by first_true_indices

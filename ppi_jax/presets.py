@@ -29,6 +29,7 @@ VARIANTS = {
     "continuous_on_pointflow": (True, False, True),
 }
 PRESETS = ("paper", "simple", "cpu")
+MLP_ACTIVATIONS = ("gelu", "relu")  # model.mlp_activation
 
 
 def _base() -> ml_collections.ConfigDict:
@@ -140,8 +141,8 @@ def validate(cfg) -> None:
     """Raises ValueError naming the field when a model config is inconsistent."""
     if cfg.variant not in VARIANTS:
         raise ValueError(f"model.variant={cfg.variant!r}; valid: {tuple(VARIANTS)}")
-    if cfg.get("mlp_activation", "gelu") not in ("gelu", "relu"):
-        raise ValueError(f"model.mlp_activation={cfg.mlp_activation!r}; valid: ('gelu', 'relu')")
+    if cfg.get("mlp_activation", "gelu") not in MLP_ACTIVATIONS:
+        raise ValueError(f"model.mlp_activation={cfg.mlp_activation!r}; valid: {MLP_ACTIVATIONS}")
     unroll = cfg.get("layer_scan_unroll", 1)
     if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 0:
         raise ValueError(f"model.layer_scan_unroll={unroll!r} must be an int >= 0 (0 = all layers)")
