@@ -209,13 +209,22 @@ class RelativeAttention(nn.Module):
         self.out_proj = nn.Dense(self.width, dtype=self.dtype)
         self.norm = nn.LayerNorm(dtype=self.dtype)
 
-    def _heads(self, query, context, query_pos, context_pos, cond, context_mask):
+    def _heads(self, query, context, query_pos, context_pos, cond, context_mask, num_queries):
         """Shared front end of ``__call__`` and ``attention_weights``.
 
         Returns:
-          q: (B, Lq, H, Dh), k and v: (B, Lk, H, Dh), mask: (B, 1, 1, Lk) bool or None.
+          q: (B, Lq, H, Dh) (Lq = num_queries when given), k and v: (B, Lk, H, Dh),
+          mask: (B, 1, 1, Lk) bool or None.
         """
         _check_tokens(query, self.width, "query")
+        if num_queries is not None:
+            if context is not None:
+                raise ValueError("num_queries is for self-attention only (context must be None)")
+            if not 1 <= num_queries <= query.shape[1]:
+                raise ValueError(
+                    f"num_queries={num_queries} must be in [1, {query.shape[1]}] "
+                    f"(query {query.shape})"
+                )
         if (query_pos is None) != (context_pos is None) and context is not None:
             raise ValueError(
                 "query_pos and context_pos must be given together or both be None, got "
@@ -238,12 +247,17 @@ class RelativeAttention(nn.Module):
             raise ValueError(
                 f"query and context batch sizes differ: {query.shape} vs {context.shape}"
             )
+        if query_pos is not None:
+            _check_positions(query_pos, query, "query_pos")
+            _check_positions(context_pos, context, "context_pos")
+        if num_queries is not None:
+            # Keys and values from every token; queries (and their outputs) only for the first.
+            h = h[:, :num_queries]
+            query_pos = None if query_pos is None else query_pos[:, :num_queries]
         q = self.q_proj(h)
         k = self.k_proj(context)
         v = self.v_proj(context)
         if query_pos is not None:
-            _check_positions(query_pos, query, "query_pos")
-            _check_positions(context_pos, context, "context_pos")
             # Rotate over the full width before the head split (REFERENCE.md §2).
             q = rotary.apply_rotary(q, *rotary.rotary_cos_sin(query_pos, self.width))
             k = rotary.apply_rotary(k, *rotary.rotary_cos_sin(context_pos, self.width))
@@ -266,6 +280,7 @@ class RelativeAttention(nn.Module):
         context_pos: jax.Array | None = None,
         cond: jax.Array | None = None,
         context_mask: jax.Array | None = None,
+        num_queries: int | None = None,
     ) -> jax.Array:
         """Attends ``query`` tokens to ``context`` tokens (or to themselves).
 
@@ -277,11 +292,16 @@ class RelativeAttention(nn.Module):
           cond: (B, C) AdaLN condition or None.
           context_mask: (B, Lk) bool, True = attend; None attends to all.
             A query whose context is entirely masked gets uniform weights.
+          num_queries: self-attention only: keys and values from all Lq tokens,
+            outputs for the first ``num_queries`` only (equal to the first rows of
+            the full output, for the cost of the shorter query set).
 
         Returns:
-          (B, Lq, D): ``LayerNorm(query + W_o attention)``.
+          (B, Lq, D) (Lq = num_queries when given): ``LayerNorm(query + W_o attention)``.
         """
-        q, k, v, mask = self._heads(query, context, query_pos, context_pos, cond, context_mask)
+        q, k, v, mask = self._heads(
+            query, context, query_pos, context_pos, cond, context_mask, num_queries
+        )
         if self.is_mutable_collection("intermediates"):
             # Only for inspection (ppi_jax.attention_maps); the output below is unchanged.
             self.sow("intermediates", "attention_weights", softmax_weights(q, k, mask))
@@ -289,6 +309,8 @@ class RelativeAttention(nn.Module):
             q, k, v, mask=mask, implementation=attention_kernel(self.attention_implementation, q, k)
         )
         attended = einops.rearrange(attended, "b l h d -> b l (h d)")
+        if num_queries is not None:
+            query = query[:, :num_queries]
         return self.norm(query + self.out_proj(attended))
 
     def attention_weights(
@@ -307,7 +329,9 @@ class RelativeAttention(nn.Module):
         Returns:
           (B, H, Lq, Lk) float32, rows sum to one.
         """
-        q, k, _, mask = self._heads(query, context, query_pos, context_pos, cond, context_mask)
+        q, k, _, mask = self._heads(
+            query, context, query_pos, context_pos, cond, context_mask, None
+        )
         return softmax_weights(q, k, mask)
 
 
@@ -330,11 +354,14 @@ class AttentionBlock(nn.Module):
         context: jax.Array | None = None,
         context_pos: jax.Array | None = None,
         context_mask: jax.Array | None = None,
+        num_queries: int | None = None,
     ) -> jax.Array:
         """x: (B, L, D), x_pos: (B, L, 3) or None, cond: (B, C) or None,
         context: (B, Lk, D) or None (self-attention), context_pos: (B, Lk, 3) or None,
         context_mask: (B, Lk) bool or None (for self-attention it masks the L tokens
-        as keys) -> (B, L, D)."""
+        as keys), num_queries: self-attention only, outputs for the first
+        ``num_queries`` tokens only (see ``RelativeAttention``) -> (B, L, D)
+        (L = num_queries when given)."""
         x = RelativeAttention(
             self.width,
             self.num_heads,
@@ -342,7 +369,7 @@ class AttentionBlock(nn.Module):
             dtype=self.dtype,
             attention_implementation=self.attention_implementation,
             name="attention",
-        )(x, context, x_pos, context_pos, cond, context_mask)
+        )(x, context, x_pos, context_pos, cond, context_mask, num_queries)
         return FeedForward(
             self.width, self.ffn_hidden, use_adaln=self.use_adaln, dtype=self.dtype, name="ffn"
         )(x, cond)
@@ -372,6 +399,31 @@ class _ScannedBlock(nn.Module):
         return block(x, x_pos, cond, context_mask=mask), None
 
 
+class _PrefixBlock(nn.Module):
+    """A self-attention ``AttentionBlock`` that outputs only its first ``num_queries`` tokens."""
+
+    width: int
+    num_heads: int
+    ffn_hidden: int
+    use_adaln: bool
+    dtype: Dtype | None
+    attention_implementation: str | None
+    num_queries: int
+
+    @nn.compact
+    def __call__(self, x, x_pos, cond, mask):
+        block = AttentionBlock(
+            self.width,
+            self.num_heads,
+            self.ffn_hidden,
+            use_adaln=self.use_adaln,
+            dtype=self.dtype,
+            attention_implementation=self.attention_implementation,
+            name="block",
+        )
+        return block(x, x_pos, cond, context_mask=mask, num_queries=self.num_queries)
+
+
 class AttentionStack(nn.Module):
     """``num_layers`` self-attention ``AttentionBlock`` s over the same tokens.
 
@@ -386,6 +438,14 @@ class AttentionStack(nn.Module):
     scan iteration (0 or >= ``num_layers``: the whole stack, no loop); the
     parameters are the same whatever it is. ``remat=True`` recomputes each
     layer's activations in the backward pass instead of storing them.
+
+    ``prefix_outputs=True`` (the pose heads, which read only their stage's arm
+    tokens): the call takes ``num_outputs`` and the last layer computes queries,
+    feed-forward and outputs for the first ``num_outputs`` tokens only (keys
+    and values still come from all of them), which gives exactly the first rows
+    of the full stack's output. Its parameters then sit apart:
+    ``params["layers"]`` holds the first ``num_layers - 1`` (absent for one
+    layer) and ``params["last"]["block"]`` the last.
     """
 
     num_layers: int
@@ -397,6 +457,7 @@ class AttentionStack(nn.Module):
     attention_implementation: str | None = None
     remat: bool = False
     unroll: int = 1
+    prefix_outputs: bool = False
 
     @nn.compact
     def __call__(
@@ -405,28 +466,57 @@ class AttentionStack(nn.Module):
         x_pos: jax.Array | None,
         cond: jax.Array | None,
         mask: jax.Array | None = None,
+        num_outputs: int | None = None,
     ) -> jax.Array:
         """x: (B, L, D), x_pos: (B, L, 3) or None, cond: (B, C) or None,
-        mask: (B, L) bool key mask or None -> (B, L, D)."""
+        mask: (B, L) bool key mask or None, num_outputs: int iff ``prefix_outputs``
+        -> (B, L, D), or (B, num_outputs, D) with ``prefix_outputs``."""
         if self.num_layers < 1:
             raise ValueError(f"AttentionStack num_layers must be >= 1, got {self.num_layers}")
-        block_cls = nn.remat(_ScannedBlock) if self.remat else _ScannedBlock
-        scanned = nn.scan(
-            block_cls,
-            # Sown attention weights stack on the layer axis too: (num_layers, B, H, L, L).
-            variable_axes={"params": 0, "intermediates": 0},
-            split_rngs={"params": True},
-            in_axes=(nn.broadcast, nn.broadcast, nn.broadcast),
-            length=self.num_layers,
-            unroll=self.num_layers if self.unroll <= 0 else min(self.unroll, self.num_layers),
-        )
-        x, _ = scanned(
+        if self.prefix_outputs != (num_outputs is not None):
+            raise ValueError(
+                f"AttentionStack(prefix_outputs={self.prefix_outputs}) needs num_outputs "
+                f"{'as an int' if self.prefix_outputs else 'to be None'}, got {num_outputs!r}"
+            )
+        args = (
             self.width,
             self.num_heads,
             self.ffn_hidden,
             self.use_adaln,
             self.dtype,
             self.attention_implementation,
-            name="layers",
-        )(x, x_pos, cond, mask)
+        )
+        num_scanned = self.num_layers - 1 if self.prefix_outputs else self.num_layers
+        if num_scanned > 0:
+            block_cls = nn.remat(_ScannedBlock) if self.remat else _ScannedBlock
+            unroll = self.unroll
+            scanned = nn.scan(
+                block_cls,
+                # Sown attention weights stack on the layer axis too: (num_layers, B, H, L, L).
+                variable_axes={"params": 0, "intermediates": 0},
+                split_rngs={"params": True},
+                in_axes=(nn.broadcast, nn.broadcast, nn.broadcast),
+                length=num_scanned,
+                unroll=num_scanned if unroll <= 0 else min(unroll, num_scanned),
+            )
+            x, _ = scanned(*args, name="layers")(x, x_pos, cond, mask)
+        if self.prefix_outputs:
+            last_cls = nn.remat(_PrefixBlock) if self.remat else _PrefixBlock
+            x = last_cls(*args, num_outputs, name="last")(x, x_pos, cond, mask)
         return x
+
+
+def full_stack_params(params: dict) -> dict:
+    """``AttentionStack(prefix_outputs=True)`` parameters -> those of the plain stack.
+
+    Stacks ``params["last"]["block"]`` under ``params["layers"]["block"]`` as layer
+    ``num_layers - 1``, so the same weights run as an ordinary ``AttentionStack``
+    (outputs for every token). For tests and for inspecting the pose heads.
+    """
+    last = jax.tree.map(lambda a: a[None], params["last"]["block"])
+    if "layers" not in params:
+        return {"layers": {"block": last}}
+    stacked = jax.tree.map(
+        lambda a, b: jnp.concatenate([a, b], axis=0), params["layers"]["block"], last
+    )
+    return {"layers": {"block": stacked}}

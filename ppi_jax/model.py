@@ -122,7 +122,12 @@ class PoseHeads(nn.Module):
     """The position and the rotation head, evaluated together as one batched pair.
 
     Each head: ``num_layers`` self-attention layers over the stage's sequence,
-    then per-arm MLPs on the arm tokens. The two heads have separate
+    then per-arm MLPs on the arm tokens. Only the arm tokens are read, so the
+    last layer computes queries and outputs for those alone
+    (``AttentionStack(prefix_outputs=True)``; keys and values from the whole
+    sequence): the same result for 2T instead of L queries, which in the
+    ``paper`` preset (L = 1232 or 1332, 2T = 8 or 100) removes about an eighth
+    of the training step's FLOPs. The two heads have separate
     parameters (stacked on a leading axis of 2) but identical inputs, so
     running them under one ``nn.vmap`` halves the number of GPU kernels they
     launch (each does twice the work), which matters at batch 1 where a
@@ -157,12 +162,14 @@ class PoseHeads(nn.Module):
                 width=self.width,
                 num_heads=self.num_heads,
                 ffn_hidden=self.ffn_hidden,
+                prefix_outputs=True,
                 name="attn",
                 **(self.layer_kwargs or {}),
-            )(seq, seq_pos, cond)
+            )(seq, seq_pos, cond, None, 2 * tokens_per_arm)
         else:
-            seqs = jnp.broadcast_to(seq, (2,) + seq.shape)
-        arm_tokens = seqs[:, :, : 2 * tokens_per_arm].reshape(2, b, 2, tokens_per_arm, self.width)
+            arm_seq = seq[:, : 2 * tokens_per_arm]
+            seqs = jnp.broadcast_to(arm_seq, (2,) + arm_seq.shape)
+        arm_tokens = seqs.reshape(2, b, 2, tokens_per_arm, self.width)
         return PerArmMLP(self.width, self.out, num_heads=2, activation=self.activation, name="mlp")(
             arm_tokens.astype(jnp.float32)
         )

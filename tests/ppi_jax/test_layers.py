@@ -337,6 +337,66 @@ def test_attention_stack_equals_sequential_blocks():
         np.testing.assert_allclose(np.asarray(other), np.asarray(got), atol=1e-6)
 
 
+def test_self_attention_num_queries_gives_the_first_rows(attention):
+    variables, _, _ = attention
+    apply = layers.RelativeAttention(D, H).apply  # num_queries is static: not jitted here
+    x = _inputs(5)
+    mask = np.array([[True] * 4 + [False], [False] + [True] * 4])
+    args = (x["query"], None, x["query_pos"], None, x["cond"], mask)
+    full = np.asarray(apply(variables, *args))
+    for n in (1, 3, LQ):
+        got = np.asarray(apply(variables, *args, n))
+        assert got.shape == (B, n, D)
+        np.testing.assert_allclose(got, full[:, :n], atol=1e-6)
+    for bad in (0, LQ + 1):
+        with pytest.raises(ValueError, match="num_queries"):
+            apply(variables, *args, bad)
+    with pytest.raises(ValueError, match="self-attention only"):
+        apply(variables, x["query"], x["context"], None, None, x["cond"], None, 2)
+
+
+@pytest.mark.parametrize("num_layers", [1, 3])
+def test_prefix_output_stack_equals_first_rows_of_full_stack(num_layers):
+    # The pose heads' stack computes its last layer for the first n tokens only; with the
+    # same weights it must give the full stack's first n rows, and the same gradients.
+    x = _inputs(10)
+    n = 2
+    args = (x["query"], x["query_pos"], x["cond"])
+    prefix = layers.AttentionStack(num_layers, D, H, 16, prefix_outputs=True, unroll=0)
+    prefix_remat = layers.AttentionStack(num_layers, D, H, 16, prefix_outputs=True, remat=True)
+    full = layers.AttentionStack(num_layers, D, H, 16)
+    variables = _random_variables(prefix, *args, None, n, scale=0.3)
+    params = variables["params"]
+    assert ("layers" in params) == (num_layers > 1)
+    full_params = layers.full_stack_params(params)
+    assert all(leaf.shape[0] == num_layers for leaf in jax.tree.leaves(full_params))
+
+    def loss_prefix(p, m):
+        return jnp.sum(jnp.sin(m.apply({"params": p}, *args, None, n)))
+
+    def loss_full(p):
+        return jnp.sum(jnp.sin(full.apply({"params": p}, *args)[:, :n]))
+
+    @jax.jit
+    def run(p):
+        out = prefix.apply({"params": p}, *args, None, n)
+        ref = full.apply({"params": layers.full_stack_params(p)}, *args)
+        g_prefix = jax.grad(loss_prefix)(p, prefix_remat)
+        g_full = jax.grad(lambda q: loss_full(layers.full_stack_params(q)))(p)
+        return out, ref, g_prefix, g_full
+
+    out, ref, g_prefix, g_full = run(params)
+    assert out.shape == (B, n, D)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref[:, :n]), atol=1e-5)
+    assert float(jnp.max(jnp.abs(ref[:, n:] - ref[:, :1]))) > 1e-2  # other rows differ
+    for a, b in zip(jax.tree.leaves(g_prefix), jax.tree.leaves(g_full), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+    with pytest.raises(ValueError, match="num_outputs"):
+        prefix.apply(variables, *args)
+    with pytest.raises(ValueError, match="num_outputs"):
+        full.apply({"params": full_params}, *args, None, n)
+
+
 def test_attention_block_cross_attention_and_bfloat16():
     x = _inputs(9)
     args = (x["query"], x["query_pos"], x["cond"], x["context"], x["context_pos"])

@@ -273,7 +273,8 @@ def test_pallas_fps_gives_the_same_loss_and_gradients():
 
 def test_pose_heads_equal_two_separate_heads():
     # PoseHeads runs the position and rotation heads as one vmapped pair; each must equal
-    # its own AttentionStack + per-arm MLP on its slice of the stacked parameters.
+    # its own AttentionStack + per-arm MLP on its slice of the stacked parameters (the full
+    # stack, although PoseHeads computes its last layer for the arm tokens only).
     from ppi_jax import layers
     from ppi_jax.model import PoseHeads
 
@@ -290,7 +291,7 @@ def test_pose_heads_equal_two_separate_heads():
     params = jax.tree.unflatten(
         tree, [x + 0.1 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise, strict=True)]
     )
-    stack = layers.AttentionStack(2, d, 4, 16)
+    stack = layers.AttentionStack(2, d, 4, 16)  # the full stack: outputs for every token
 
     @jax.jit
     def run(p):
@@ -298,6 +299,7 @@ def test_pose_heads_equal_two_separate_heads():
         expected = []
         for n in range(2):
             attn = jax.tree.map(lambda a, n=n: a[n], p["attn"])
+            attn = layers.full_stack_params(attn)
             out = stack.apply({"params": attn}, seq, pos, cond)
             arm = out[:, : 2 * t].reshape(b, 2, t, d)
             mlp = jax.tree.map(lambda a, n=n: a[n], p["mlp"])
