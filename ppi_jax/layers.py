@@ -209,7 +209,36 @@ class RelativeAttention(nn.Module):
         self.out_proj = nn.Dense(self.width, dtype=self.dtype)
         self.norm = nn.LayerNorm(dtype=self.dtype)
 
-    def _heads(self, query, context, query_pos, context_pos, cond, context_mask, num_queries):
+    def _split(self, t: jax.Array) -> jax.Array:
+        return einops.rearrange(t, "b l (h d) -> b l h d", h=self.num_heads)
+
+    def project_context(
+        self, context: jax.Array, context_pos: jax.Array | None = None
+    ) -> tuple[jax.Array, jax.Array]:
+        """Keys and values of ``context`` tokens, keys rotated by ``context_pos`` when given.
+
+        They depend on neither the queries nor the AdaLN condition, so a
+        cross-attention to a fixed context (the point cloud, across the
+        denoising steps of one sample) can compute them once and pass them to
+        ``__call__`` as ``context_kv``.
+
+        Args:
+          context: (B, Lk, D); context_pos: (B, Lk, 3) or None.
+
+        Returns:
+          (k, v), each (B, Lk, H, Dh).
+        """
+        _check_tokens(context, self.width, "context")
+        k = self.k_proj(context)
+        v = self.v_proj(context)
+        if context_pos is not None:
+            _check_positions(context_pos, context, "context_pos")
+            k = rotary.apply_rotary(k, *rotary.rotary_cos_sin(context_pos, self.width))
+        return self._split(k), self._split(v)
+
+    def _heads(
+        self, query, context, query_pos, context_pos, cond, context_mask, num_queries, context_kv
+    ):
         """Shared front end of ``__call__`` and ``attention_weights``.
 
         Returns:
@@ -218,59 +247,70 @@ class RelativeAttention(nn.Module):
         """
         _check_tokens(query, self.width, "query")
         if num_queries is not None:
-            if context is not None:
+            if context is not None or context_kv is not None:
                 raise ValueError("num_queries is for self-attention only (context must be None)")
             if not 1 <= num_queries <= query.shape[1]:
                 raise ValueError(
                     f"num_queries={num_queries} must be in [1, {query.shape[1]}] "
                     f"(query {query.shape})"
                 )
+        if context_kv is not None and (context is not None or context_pos is not None):
+            raise ValueError(
+                "context_kv replaces context and context_pos: pass one or the other "
+                "(context_pos goes to project_context)"
+            )
         if (query_pos is None) != (context_pos is None) and context is not None:
             raise ValueError(
                 "query_pos and context_pos must be given together or both be None, got "
                 f"query_pos={'None' if query_pos is None else query_pos.shape}, "
                 f"context_pos={'None' if context_pos is None else context_pos.shape}"
             )
-        if context is None and context_pos is not None:
+        if context is None and context_kv is None and context_pos is not None:
             raise ValueError(
                 "self-attention (context=None) takes its positions from query_pos; "
                 "context_pos must be None"
             )
+        if query_pos is not None:
+            _check_positions(query_pos, query, "query_pos")
         if cond is not None and self.use_adaln:
             h = self.adaln(query, cond)
         else:
             h = query
-        if context is None:
-            context, context_pos = h, query_pos
-        _check_tokens(context, self.width, "context")
-        if context.shape[0] != query.shape[0]:
-            raise ValueError(
-                f"query and context batch sizes differ: {query.shape} vs {context.shape}"
-            )
-        if query_pos is not None:
-            _check_positions(query_pos, query, "query_pos")
-            _check_positions(context_pos, context, "context_pos")
+        if context_kv is None:
+            if context is None:
+                context, context_pos = h, query_pos
+            _check_tokens(context, self.width, "context")
+            if context.shape[0] != query.shape[0]:
+                raise ValueError(
+                    f"query and context batch sizes differ: {query.shape} vs {context.shape}"
+                )
+            k, v = self.project_context(context, context_pos)
+        else:
+            k, v = context_kv
+            head_dim = self.width // self.num_heads
+            expected = (query.shape[0], k.shape[1], self.num_heads, head_dim)
+            if k.shape != expected or v.shape != expected:
+                raise ValueError(
+                    f"context_kv must be two arrays of shape (B, Lk, H, Dh) = {expected}, "
+                    f"got {k.shape} and {v.shape}"
+                )
         if num_queries is not None:
             # Keys and values from every token; queries (and their outputs) only for the first.
             h = h[:, :num_queries]
             query_pos = None if query_pos is None else query_pos[:, :num_queries]
         q = self.q_proj(h)
-        k = self.k_proj(context)
-        v = self.v_proj(context)
         if query_pos is not None:
             # Rotate over the full width before the head split (REFERENCE.md §2).
             q = rotary.apply_rotary(q, *rotary.rotary_cos_sin(query_pos, self.width))
-            k = rotary.apply_rotary(k, *rotary.rotary_cos_sin(context_pos, self.width))
-        split = lambda t: einops.rearrange(t, "b l (h d) -> b l h d", h=self.num_heads)
         mask = None
         if context_mask is not None:
-            expected = context.shape[:2]
+            expected = k.shape[:2]
             if context_mask.shape != expected:
                 raise ValueError(
                     f"context_mask must have shape {expected}, got {context_mask.shape}"
                 )
             mask = context_mask.astype(bool)[:, None, None, :]
-        return split(q), split(k), split(v), mask
+        return self._split(q), k, v, mask
 
     def __call__(
         self,
@@ -281,6 +321,7 @@ class RelativeAttention(nn.Module):
         cond: jax.Array | None = None,
         context_mask: jax.Array | None = None,
         num_queries: int | None = None,
+        context_kv: tuple[jax.Array, jax.Array] | None = None,
     ) -> jax.Array:
         """Attends ``query`` tokens to ``context`` tokens (or to themselves).
 
@@ -295,12 +336,15 @@ class RelativeAttention(nn.Module):
           num_queries: self-attention only: keys and values from all Lq tokens,
             outputs for the first ``num_queries`` only (equal to the first rows of
             the full output, for the cost of the shorter query set).
+          context_kv: ``project_context(context, context_pos)`` computed
+            beforehand, instead of ``context`` and ``context_pos`` (pass
+            ``query_pos`` exactly when ``context_pos`` was given there).
 
         Returns:
           (B, Lq, D) (Lq = num_queries when given): ``LayerNorm(query + W_o attention)``.
         """
         q, k, v, mask = self._heads(
-            query, context, query_pos, context_pos, cond, context_mask, num_queries
+            query, context, query_pos, context_pos, cond, context_mask, num_queries, context_kv
         )
         if self.is_mutable_collection("intermediates"):
             # Only for inspection (ppi_jax.attention_maps); the output below is unchanged.
@@ -330,7 +374,7 @@ class RelativeAttention(nn.Module):
           (B, H, Lq, Lk) float32, rows sum to one.
         """
         q, k, _, mask = self._heads(
-            query, context, query_pos, context_pos, cond, context_mask, None
+            query, context, query_pos, context_pos, cond, context_mask, None, None
         )
         return softmax_weights(q, k, mask)
 
@@ -345,7 +389,22 @@ class AttentionBlock(nn.Module):
     dtype: Dtype | None = None
     attention_implementation: str | None = None
 
-    @nn.compact
+    def setup(self):
+        self.attention = RelativeAttention(
+            self.width,
+            self.num_heads,
+            use_adaln=self.use_adaln,
+            dtype=self.dtype,
+            attention_implementation=self.attention_implementation,
+        )
+        self.ffn = FeedForward(
+            self.width, self.ffn_hidden, use_adaln=self.use_adaln, dtype=self.dtype
+        )
+
+    def project_context(self, context, context_pos=None):
+        """The attention's ``RelativeAttention.project_context``: (k, v), each (B, Lk, H, Dh)."""
+        return self.attention.project_context(context, context_pos)
+
     def __call__(
         self,
         x: jax.Array,
@@ -355,24 +414,19 @@ class AttentionBlock(nn.Module):
         context_pos: jax.Array | None = None,
         context_mask: jax.Array | None = None,
         num_queries: int | None = None,
+        context_kv: tuple[jax.Array, jax.Array] | None = None,
     ) -> jax.Array:
         """x: (B, L, D), x_pos: (B, L, 3) or None, cond: (B, C) or None,
         context: (B, Lk, D) or None (self-attention), context_pos: (B, Lk, 3) or None,
         context_mask: (B, Lk) bool or None (for self-attention it masks the L tokens
         as keys), num_queries: self-attention only, outputs for the first
-        ``num_queries`` tokens only (see ``RelativeAttention``) -> (B, L, D)
-        (L = num_queries when given)."""
-        x = RelativeAttention(
-            self.width,
-            self.num_heads,
-            use_adaln=self.use_adaln,
-            dtype=self.dtype,
-            attention_implementation=self.attention_implementation,
-            name="attention",
-        )(x, context, x_pos, context_pos, cond, context_mask, num_queries)
-        return FeedForward(
-            self.width, self.ffn_hidden, use_adaln=self.use_adaln, dtype=self.dtype, name="ffn"
-        )(x, cond)
+        ``num_queries`` tokens only (see ``RelativeAttention``), context_kv:
+        ``project_context(context, context_pos)`` instead of context and
+        context_pos -> (B, L, D) (L = num_queries when given)."""
+        x = self.attention(
+            x, context, x_pos, context_pos, cond, context_mask, num_queries, context_kv
+        )
+        return self.ffn(x, cond)
 
 
 class _ScannedBlock(nn.Module):

@@ -7,7 +7,8 @@ already normalised by the one isotropic workspace normaliser (normalize.py).
 Token groups (B = batch, D = width):
   cloud:      the full point cloud, features through an MLP (no xyz in the
               feature), positions = point xyz; keys/values of the first
-              cross-attention layers.                         (B, N, D)
+              cross-attention layers, projected once in ``encode`` (they
+              do not change across denoising steps).          (B, N, D)
   scene:      PointNet++ tokens with their centroid xyz.      (B, M, D)
   pointflow:  one token per query point (MLP of its xyz).     (B, Nq, D)
   keypose:    noisy keyposes, 2 arms x K.                     (B, 2K, D)
@@ -286,9 +287,14 @@ class PPIDenoiser(nn.Module):
         chex.assert_shape(proprio, (b, 2, 8))
         chex.assert_shape(query_points, (b, cfg.num_query, 3))
         scene_pos, scene_tokens = self.scene_encoder(points, features)
+        cloud_tokens = self.cloud_mlp(features)
         ctx = dict(
-            cloud_pos=points,
-            cloud_tokens=self.cloud_mlp(features),
+            # Keys and values of the full-cloud cross-attention layers: they depend on
+            # neither the noisy actions nor the denoising step, so a sampler computes them
+            # once per observation instead of once per step.
+            cloud_kv=tuple(
+                layer.project_context(cloud_tokens, points) for layer in self.cross_layers
+            ),
             scene_pos=scene_pos,
             scene_tokens=scene_tokens,
             lang_token=self.lang_mlp(lang)[:, None, :],
@@ -356,8 +362,8 @@ class PPIDenoiser(nn.Module):
             sizes.append(2 * h)
         x = jnp.concatenate(groups, axis=1)
         x_pos = jnp.concatenate(group_pos, axis=1)
-        for layer in self.cross_layers:
-            x = layer(x, x_pos, cond, context=ctx["cloud_tokens"], context_pos=ctx["cloud_pos"])
+        for layer, kv in zip(self.cross_layers, ctx["cloud_kv"], strict=True):
+            x = layer(x, x_pos, cond, context_kv=kv)
         parts = jnp.split(x, list(_cumsum(sizes[:-1])), axis=1)
         pos_parts = jnp.split(x_pos, list(_cumsum(sizes[:-1])), axis=1)
         i = 0

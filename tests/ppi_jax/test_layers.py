@@ -204,6 +204,26 @@ def test_cross_attention_matches_numpy(attention, rotary, masked):
     np.testing.assert_allclose(w, expected_w, atol=1e-5)
 
 
+@pytest.mark.parametrize("rotary", [True, False])
+def test_cross_attention_with_projected_context_is_the_same(rotary):
+    x = _inputs(6)
+    module = layers.RelativeAttention(D, H)
+    qpos = x["query_pos"] if rotary else None
+    kpos = x["context_pos"] if rotary else None
+    args = (x["query"], x["context"], qpos, kpos, x["cond"])
+    variables = _random_variables(module, *args)
+    direct = module.apply(variables, *args)
+    kv = module.apply(variables, x["context"], kpos, method="project_context")
+    assert kv[0].shape == kv[1].shape == (B, LK, H, D // H)
+    cached = module.apply(variables, x["query"], None, qpos, None, x["cond"], context_kv=kv)
+    np.testing.assert_allclose(np.asarray(cached), np.asarray(direct), atol=1e-6)
+    with pytest.raises(ValueError, match="context_kv replaces"):
+        module.apply(variables, *args, context_kv=kv)
+    with pytest.raises(ValueError, match="context_kv must be"):
+        bad = (kv[0][:, :, :1], kv[1])  # one head of keys
+        module.apply(variables, x["query"], None, qpos, None, x["cond"], context_kv=bad)
+
+
 def test_self_attention_matches_numpy(attention):
     variables, apply, _ = attention
     x = _inputs(4)

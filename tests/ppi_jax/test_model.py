@@ -1,6 +1,7 @@
 """The staged denoiser and the policy bundle: unidirectional attention, variants, sampling."""
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -202,6 +203,38 @@ def test_ddim_eta0_sample_is_deterministic_and_ddpm_runs(full):
     assert float(jnp.max(jnp.abs(a["actions"] - d["actions"]))) > 1e-4
     c = sample(params, obs, jax.random.PRNGKey(0), sampler="ddpm")
     assert np.all(np.isfinite(c["actions"]))
+
+
+def _dot_shapes(jaxpr, inside_loop=False, found=None):
+    """(lhs shape, rhs shape, inside a scan/while body) of every dot_general of a jaxpr."""
+    found = [] if found is None else found
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            found.append((eqn.invars[0].aval.shape, eqn.invars[1].aval.shape, inside_loop))
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            loop = inside_loop or eqn.primitive.name in ("scan", "while")
+            _dot_shapes(sub, loop, found)
+    return found
+
+
+def test_sampler_projects_the_cloud_once_not_once_per_step(full):
+    # The full-cloud keys/values do not depend on the step or the noisy actions: encode
+    # computes them, and no (B, N, D) x (D, D) projection of the N cloud points is left
+    # inside the sampler's loop.
+    cfg, pol, params, batch = full
+    obs = {k: batch[k] for k in policy_lib.OBS_KEYS}
+    jaxpr = jax.make_jaxpr(lambda p, o, k: pol.sample(p, o, k, sampler="ddim", steps=3))(
+        params, obs, jax.random.PRNGKey(0)
+    )
+    cloud_proj = [
+        (lhs, inside)
+        for lhs, rhs, inside in _dot_shapes(jaxpr.jaxpr)
+        if lhs[-2:] == (cfg.num_points, cfg.width) and rhs == (cfg.width, cfg.width)
+    ]
+    # cloud_mlp's second layer and the k and v projections of each cross layer, all outside.
+    assert len(cloud_proj) == 1 + 2 * cfg.num_cross_layers
+    assert not any(inside for _, inside in cloud_proj)
+    assert any(inside for *_, inside in _dot_shapes(jaxpr.jaxpr))  # the loop has the denoiser
 
 
 def test_wrong_shapes_fail_at_the_boundary_with_expected_and_actual(full):
