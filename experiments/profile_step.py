@@ -183,16 +183,22 @@ def summarise(events: list[dict], sources: dict, calls: int, top: int) -> dict:
 
 
 def apply_overrides(cfg, overrides: list[str]) -> None:
-    """``["layer_scan_unroll=0", ...]``: set model-config fields (values parsed as JSON
-    where they parse, else kept as strings); unknown keys raise."""
+    """``["layer_scan_unroll=0", "diffusion.sample_unroll=0", ...]``: set model-config
+    fields, dotted keys for nested ones (values parsed as JSON where they parse, else
+    kept as strings); unknown keys raise."""
     for item in overrides:
         key, sep, value = item.partition("=")
-        if not sep or key not in cfg:
-            raise SystemExit(f"--set {item!r}: expected KEY=VALUE with KEY one of {sorted(cfg)}")
+        *parents, leaf = key.split(".")
+        node = cfg
+        for name in parents:  # dotted keys reach nested fields: diffusion.sample_unroll=0
+            node = node.get(name) if hasattr(node, "get") else None
+        if not sep or not hasattr(node, "keys") or leaf not in node:
+            valid = sorted(node) if hasattr(node, "keys") else sorted(cfg)
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE with KEY one of {valid}")
         try:
-            cfg[key] = json.loads(value)
+            node[leaf] = json.loads(value)
         except json.JSONDecodeError:
-            cfg[key] = value
+            node[leaf] = value
 
 
 def add_override_flag(parser: argparse.ArgumentParser) -> None:

@@ -288,6 +288,7 @@ def sample(
     num_steps: int = 20,
     eta: float = 0.0,
     clip_sample: float | None = None,
+    unroll: int = 1,
 ) -> tuple[tuple[jax.Array, ...], Any]:
     """Runs the reverse process from pure noise as one ``lax.scan``.
 
@@ -301,10 +302,14 @@ def sample(
         (``ddim_timesteps(T, num_steps)``).
       eta: DDIM noise scale (ignored by DDPM).
       clip_sample: clip bound of the x0 estimates, or None.
+      unroll: denoising steps per iteration of the scan's loop (0: all of them,
+        straight-line code with no loop; same result, longer compile).
 
     Returns:
       (x_0 tuple, aux of the last eps_fn call).
     """
+    if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 0:
+        raise ValueError(f"unroll must be an int >= 0 (0 = all steps), got {unroll!r}")
     if sampler not in SAMPLERS:
         raise ValueError(f"unknown sampler {sampler!r}; valid: {SAMPLERS}")
     x_T = tuple(x_T)
@@ -360,5 +365,11 @@ def sample(
         aux = jax.tree.map(lambda a, s: jnp.asarray(a, s.dtype), aux, aux_shape)
         return (new_x, aux), None
 
-    (x0, aux), _ = jax.lax.scan(body, (x_T, aux0), (step_ids, timesteps, prev_timesteps))
+    n = int(timesteps.shape[0])
+    (x0, aux), _ = jax.lax.scan(
+        body,
+        (x_T, aux0),
+        (step_ids, timesteps, prev_timesteps),
+        unroll=n if unroll == 0 else min(unroll, n),
+    )
     return x0, aux

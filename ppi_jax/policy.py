@@ -229,6 +229,7 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
             num_steps=steps,
             eta=eta,
             clip_sample=clip,
+            unroll=int(dcfg.get("sample_unroll", 1)),
         )
         x0 = list(x0)
 

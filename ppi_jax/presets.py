@@ -82,6 +82,9 @@ def _base() -> ml_collections.ConfigDict:
             sampler="ddpm",
             num_inference_steps=20,
             clip_sample=0.0,  # 0 disables clipping of the predicted x0
+            # Denoising steps per iteration of the sampler's loop (diffusion.sample's
+            # unroll; 0 = all: no loop, for few steps such as DDIM 5).
+            sample_unroll=1,
         )
     )
     c.loss = ml_collections.ConfigDict(dict(w_pos=30.0, w_rot=10.0, w_open=30.0, w_pointflow=600.0))
@@ -183,6 +186,9 @@ def validate(cfg) -> None:
     d = cfg.diffusion
     if d.sampler not in ("ddpm", "ddim"):
         raise ValueError(f"model.diffusion.sampler={d.sampler!r}; valid: ddpm, ddim")
+    su = d.get("sample_unroll", 1)
+    if not isinstance(su, int) or isinstance(su, bool) or su < 0:
+        raise ValueError(f"model.diffusion.sample_unroll={su!r} must be an int >= 0 (0 = all)")
     if not 1 <= d.num_inference_steps <= d.num_train_steps:
         raise ValueError(
             f"model.diffusion.num_inference_steps={d.num_inference_steps} must be in "

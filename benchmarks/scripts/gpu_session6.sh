@@ -18,22 +18,23 @@ if [ "$part" = A ]; then
   # issue 5: paper train step, new code then the comparison commit.
   new timeout 140 $train --out $OUT/train_new.json 2>&1 | grep -v warp | tee $OUT/train_new.txt | tail -4
   base timeout 140 $train --out $OUT/train_base.json 2>&1 | grep -v warp | tee $OUT/train_base.txt | tail -4
+  # issue 2: simple DDIM 5 at batch 1: new code with the sampler loop, then unrolled (no loop).
+  new timeout 70 $infer --cases simple_ddim5 --batches 1 --out $OUT/infer_simple_new.json 2>&1 \
+    | grep -v warp | tee $OUT/infer_simple_new.txt | tail -2
+  new timeout 90 $infer --cases simple_ddim5 --batches 1 --set diffusion.sample_unroll=0 \
+    --out $OUT/infer_simple_new_unroll.json 2>&1 | grep -v warp | tee $OUT/infer_simple_new_unroll.txt | tail -2
+  base timeout 70 $infer --cases simple_ddim5 --batches 1 --out $OUT/infer_simple_base.json 2>&1 \
+    | grep -v warp | tee $OUT/infer_simple_base.txt | tail -2
+else
+  # issue 2: paper DDIM 20 at batch 1, new and comparison commit.
+  new timeout 90 $infer --cases paper_ddim20 --batches 1 --out $OUT/infer_paper_new.json 2>&1 \
+    | grep -v warp | tee $OUT/infer_paper_new.txt | tail -2
+  base timeout 90 $infer --cases paper_ddim20 --batches 1 --out $OUT/infer_paper_base.json 2>&1 \
+    | grep -v warp | tee $OUT/infer_paper_base.txt | tail -2
   # issue 5 map: kernel-level profile of the new train gradient (command buffers off).
   XLA_FLAGS=--xla_gpu_enable_command_buffer= new timeout 150 python3 -m experiments.profile_step \
     --dtype bfloat16 --attention cudnn --repeats 2 --top 40 --what grad:paper:64 --out $OUT/prof_grad \
     2>&1 | grep -v warp | tee $OUT/prof_grad.txt | head -90
-  # issue 2: simple DDIM 5 at batch 1.
-  new timeout 75 $infer --cases simple_ddim5 --batches 1 --out $OUT/infer_simple_new.json 2>&1 \
-    | grep -v warp | tee $OUT/infer_simple_new.txt | tail -3
-else
-  # issue 2: paper DDIM 20 at batch 1, new and comparison commit; simple with the loop; the rest.
-  new timeout 90 $infer --cases paper_ddim20 --batches 1 --out $OUT/infer_paper_new.json 2>&1 \
-    | grep -v warp | tee $OUT/infer_paper_new.txt | tail -3
-  base timeout 90 $infer --cases paper_ddim20 --batches 1 --out $OUT/infer_paper_base.json 2>&1 \
-    | grep -v warp | tee $OUT/infer_paper_base.txt | tail -3
-  XLA_FLAGS=--xla_gpu_enable_command_buffer= new timeout 120 python3 -m experiments.profile_step \
-    --dtype bfloat16 --attention cudnn --repeats 3 --top 30 --what sample:simple:1:ddim:5 \
-    --out $OUT/prof_simple 2>&1 | grep -v warp | tee $OUT/prof_simple.txt | head -60
-  new timeout 250 $infer --cases all --repeats 5 --out $OUT/infer_all_new.json 2>&1 \
+  new timeout 200 $infer --cases all --repeats 5 --out $OUT/infer_all_new.json 2>&1 \
     | grep -v warp | tee $OUT/infer_all_new.txt | tail -12
 fi

@@ -57,3 +57,9 @@ def test_overrides_parse_json_and_reject_unknown_keys():
     assert cfg.layer_scan_unroll == 0 and cfg.mlp_activation == "relu"
     with pytest.raises(SystemExit, match="KEY=VALUE"):
         ps.apply_overrides(cfg, ["no_such_key=1"])
+    ps.apply_overrides(cfg, ["diffusion.sample_unroll=0"])  # nested field
+    assert cfg.diffusion.sample_unroll == 0
+    with pytest.raises(SystemExit, match="sample_unroll"):  # lists the nested keys
+        ps.apply_overrides(cfg, ["diffusion.no_such_key=1"])
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        ps.apply_overrides(cfg, ["width.x=1"])

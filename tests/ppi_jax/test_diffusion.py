@@ -283,6 +283,31 @@ def test_sample_jits_with_eps_fn_closing_over_traced_params():
     assert np.isfinite(float(grad)) and float(grad) != 0.0
 
 
+def test_unrolled_sampler_equals_the_loop(schedules):
+    # unroll changes the program's shape (no while loop at 0), never the samples.
+    pair = (schedules["scaled_linear"], schedules["squaredcos_cap_v2"])
+    x_T = tuple(jax.random.normal(jax.random.key(i), s) for i, s in enumerate([(2, 3), (2, 4)]))
+    eps_fn = lambda x, t: (tuple(0.3 * xi + 1e-3 * t[:, None] for xi in x), {"t": t})
+    run = lambda u: jax.jit(
+        functools.partial(
+            diffusion.sample, eps_fn, pair, sampler="ddim", num_steps=7, eta=0.5, unroll=u
+        )
+    )(x_T, jax.random.key(3))
+    (ref, ref_aux), *others = [run(u) for u in (1, 0, 3, 100)]
+    for x0, aux in others:
+        for a, b in zip(x0, ref, strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(aux["t"]), np.asarray(ref_aux["t"]))
+    loop = jax.make_jaxpr(
+        lambda x: diffusion.sample(eps_fn, pair, x, jax.random.key(0), num_steps=7, unroll=0)
+    )(x_T)
+    assert "scan" not in {e.primitive.name for e in loop.jaxpr.eqns} or all(
+        e.params.get("unroll") in (7, True) for e in loop.jaxpr.eqns if e.primitive.name == "scan"
+    )
+    with pytest.raises(ValueError, match="unroll"):
+        diffusion.sample(eps_fn, pair, x_T, jax.random.key(0), unroll=-1)
+
+
 def test_sample_errors(schedules):
     s = schedules["linear"]
     eps_fn = lambda x, t: (x, None)
