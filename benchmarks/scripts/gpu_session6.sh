@@ -18,6 +18,9 @@ if [ "$part" = A ]; then
   # issue 5: paper train step, new code then the comparison commit.
   new timeout 140 $train --out $OUT/train_new.json 2>&1 | grep -v warp | tee $OUT/train_new.txt | tail -4
   base timeout 140 $train --out $OUT/train_base.json 2>&1 | grep -v warp | tee $OUT/train_base.txt | tail -4
+  # issue 5: the attention kernels alone, the floor under the train step.
+  new timeout 60 python3 -m experiments.bench_attention --preset paper --batch 64 --implementation cudnn \
+    --out $OUT/attention.json 2>&1 | grep -v warp | tee $OUT/attention.txt
   # issue 2: simple DDIM 5 at batch 1: new code with the sampler loop, then unrolled (no loop).
   new timeout 70 $infer --cases simple_ddim5 --batches 1 --out $OUT/infer_simple_new.json 2>&1 \
     | grep -v warp | tee $OUT/infer_simple_new.txt | tail -2
