@@ -8,7 +8,10 @@ random clouds of the paper preset's sizes (6144 points -> 3072 centroids,
 r 0.04, 32 neighbours; 3072 -> 1024, r 0.08, 64), so that a profile's
 "encoder" share can be split into its parts. The sort-based ball query that
 ``pointcloud.first_true_indices`` replaced runs beside it on the same clouds
-(and must return the same neighbours). Prints a table, writes JSON.
+(and must return the same neighbours). Also the gradient of the neighbour
+gather wrt the per-point features (a scatter-add, the largest kernel of the
+paper train step's profile) with the gather in bfloat16 and in float32.
+Prints a table, writes JSON.
 A benchmark, not a test.
 """
 
@@ -24,7 +27,8 @@ import jax.numpy as jnp
 
 from ppi_jax import pointcloud
 
-LEVELS = ((6144, 3072, 0.04, 32), (3072, 1024, 0.08, 64))
+# (points, centroids, radius, neighbours, channels gathered per neighbour: the level's mlp[0])
+LEVELS = ((6144, 3072, 0.04, 32, 64), (3072, 1024, 0.08, 64, 128))
 
 
 def ball_query_top_k(xyz, centers, center_idx, radius, nsample):
@@ -53,7 +57,18 @@ def timed(fn, *args, repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def bench_level(batch, n, m, radius, k, repeats, fps_impl, chunk):
+def gather_grad(dtype):
+    """Gradient of a neighbour gather wrt the per-point features (an XLA scatter-add), the
+    gather done in ``dtype``: f (B, N, C) bfloat16, idx (B, M, S), cotangent (B, M, S, C)."""
+
+    def loss(f, idx, ct):
+        g = pointcloud.gather_points(f.astype(dtype), idx)
+        return jnp.sum(g.astype(jnp.float32) * ct)
+
+    return jax.jit(jax.grad(loss))
+
+
+def bench_level(batch, n, m, radius, k, channels, repeats, fps_impl, chunk, top_k=True):
     xyz = jax.random.uniform(jax.random.PRNGKey(n), (batch, n, 3)) * 0.6  # a 0.6 m cube
     fps = jax.jit(lambda p: pointcloud.farthest_point_sample(p, m, implementation=fps_impl))
     idx = fps(xyz)
@@ -63,16 +78,27 @@ def bench_level(batch, n, m, radius, k, repeats, fps_impl, chunk):
     )
     nbr = bq(xyz, centers, idx)
     old = jax.jit(lambda p, c, ci: ball_query_top_k(p, c, ci, radius, k))
-    if not bool(jnp.all(old(xyz, centers, idx) == nbr)):
+    if top_k and not bool(jnp.all(old(xyz, centers, idx) == nbr)):
         raise AssertionError("ball_query and the top_k version disagree")
     feats = jax.random.normal(jax.random.PRNGKey(1), (batch, n, 128), jnp.bfloat16)
     group = jax.jit(lambda f, i: pointcloud.gather_points(f, i.reshape(batch, -1)))
+    f_c = jax.random.normal(jax.random.PRNGKey(2), (batch, n, channels), jnp.bfloat16)
+    ct = jax.random.normal(jax.random.PRNGKey(3), (batch, m, k, channels), jnp.float32)
+    grads = {name: gather_grad(dt) for name, dt in (("bf16", jnp.bfloat16), ("f32", jnp.float32))}
+    g16, g32 = (grads[name](f_c, nbr, ct) for name in ("bf16", "f32"))
+    # Same sums up to bfloat16 rounding of the accumulation.
+    scale = float(jnp.max(jnp.abs(g32.astype(jnp.float32))))
+    if float(jnp.max(jnp.abs(g16.astype(jnp.float32) - g32.astype(jnp.float32)))) > 0.05 * scale:
+        raise AssertionError("bfloat16 and float32 scatter-adds disagree")
     return {
         "batch": batch, "points": n, "centroids": m, "nsample": k, "chunk": chunk,
+        "channels": channels,
         "fps_ms": timed(fps, xyz, repeats=repeats),
         "ball_query_ms": timed(bq, xyz, centers, idx, repeats=repeats),
-        "ball_query_top_k_ms": timed(old, xyz, centers, idx, repeats=repeats),
+        "ball_query_top_k_ms": timed(old, xyz, centers, idx, repeats=repeats) if top_k else None,
         "gather_128_ms": timed(group, feats, nbr, repeats=repeats),
+        "gather_grad_bf16_ms": timed(grads["bf16"], f_c, nbr, ct, repeats=repeats),
+        "gather_grad_f32_ms": timed(grads["f32"], f_c, nbr, ct, repeats=repeats),
     }  # fmt: skip
 
 
@@ -82,6 +108,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--fps", default="auto", choices=["xla", "pallas", "auto"])
     ap.add_argument("--chunks", default="0", help="comma list of ball-query chunk sizes, 0 = none")
+    ap.add_argument("--no_top_k", action="store_true", help="skip the slow sort-based version")
     ap.add_argument("--out", default="bench_pointnet_ops.json")
     args = ap.parse_args(argv)
     fps_impl = args.fps
@@ -91,15 +118,20 @@ def main(argv=None):
     print(f"# {jax.devices()[0].device_kind}, jax {jax.__version__}, fps {fps_impl}")
     print(
         "points -> centroids | k | chunk | fps ms | ball query ms | top_k version ms "
-        "| gather (128 ch) ms"
+        "| gather (128 ch) ms | gather grad, C ch, bf16 ms | f32 ms"
     )
-    for n, m, radius, k in LEVELS:
+    for n, m, radius, k, c in LEVELS:
         for chunk in (int(c) for c in args.chunks.split(",")):
-            r = bench_level(args.batch, n, m, radius, k, args.repeats, fps_impl, chunk or None)
+            r = bench_level(
+                args.batch, n, m, radius, k, c, args.repeats, fps_impl, chunk or None,
+                top_k=not args.no_top_k,
+            )  # fmt: skip
             rows.append(r)
+            top = "-" if r["ball_query_top_k_ms"] is None else f"{r['ball_query_top_k_ms']:.2f}"
             print(f"{n} -> {m} | {k} | {chunk or '-'} | {r['fps_ms']:.2f} | "
-                  f"{r['ball_query_ms']:.2f} | {r['ball_query_top_k_ms']:.2f} | "
-                  f"{r['gather_128_ms']:.2f}", flush=True)  # fmt: skip
+                  f"{r['ball_query_ms']:.2f} | {top} | {r['gather_128_ms']:.2f} | "
+                  f"{c}: {r['gather_grad_bf16_ms']:.2f} | {r['gather_grad_f32_ms']:.2f}",
+                  flush=True)  # fmt: skip
     with open(args.out, "w") as f:
         json.dump({"device": jax.devices()[0].device_kind, "rows": rows}, f, indent=2)
     return rows

@@ -35,6 +35,7 @@ import time
 import jax
 
 from experiments.configs import ppi as ppi_configs
+from experiments.profile_step import add_override_flag, apply_overrides
 from ppi_jax import data, train
 from ppi_jax import policy as policy_lib
 
@@ -83,6 +84,7 @@ def bench_preset(preset: str, batch_size: int, args, workdir: str) -> list[dict]
     config = bench_config(
         preset, batch_size, args.dtype, args.attention, args.steps, remat=args.remat
     )
+    apply_overrides(config.model, args.set)
     m = config.model
     store = os.path.join(workdir, f"{preset}.zarr")
     data.write_synthetic_store(
@@ -149,6 +151,7 @@ def bench_preset(preset: str, batch_size: int, args, workdir: str) -> list[dict]
                 "dtype": m.dtype,
                 "attention": m.attention_implementation or "xla",
                 "remat": bool(m.remat),
+                "overrides": list(args.set),
             }
         )
     return rows
@@ -196,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--attention", default="", choices=("", "xla", "cudnn"))
     parser.add_argument("--remat", action="store_true", help="rematerialise layer activations")
     parser.add_argument("--out", default="", help="write the rows and environment as JSON")
+    add_override_flag(parser)
     return parser
 
 

@@ -229,6 +229,7 @@ class PPIDenoiser(nn.Module):
             remat=bool(cfg.remat),
             fps_implementation=cfg.get("fps_implementation", "auto"),
             dtype=compute_dtype(cfg),
+            gather_grad=cfg.get("sa_gather_grad", "float32"),
             name="pointnet2",
         )
         self.state_mlp = MLP((cfg.state_hidden, d), activation=act, name="state_mlp")

@@ -117,6 +117,40 @@ def gather_points(x: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
     return jax.vmap(lambda xb, ib: xb[ib])(x, idx)
 
 
+@jax.custom_vjp
+def gather_points_f32_grad(x: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
+    """``gather_points`` whose gradient wrt ``x`` is accumulated in float32.
+
+    The gradient of a gather is a scatter-add of the cotangent onto ``x``. In
+    bfloat16 every one of the ~20 neighbourhoods a point belongs to is rounded
+    into the running sum, and on the GPU the 16-bit atomic add is the slow
+    path: in the ``paper`` train step's profile the two bfloat16 scatter-adds of
+    the PointNet++ grouping are the largest kernels. Here the cotangent is
+    scattered into a float32 buffer and cast to ``x.dtype`` once at the end.
+    The forward pass is ``gather_points`` itself. Same shapes and errors.
+    """
+    return gather_points(x, idx)
+
+
+def _gather_fwd(x, idx):
+    # A zero-width array of x's leading shape and dtype: all the backward pass needs.
+    return gather_points(x, idx), (idx, jnp.zeros(x.shape[:2] + (0,), x.dtype))
+
+
+def _gather_bwd(res, g):
+    idx, proto = res
+    b, n = proto.shape[:2]
+    feat = g.shape[idx.ndim :]
+    flat_idx = idx.reshape(b, -1)
+    flat_g = g.reshape(b, flat_idx.shape[1], *feat).astype(jnp.float32)
+    out = jnp.zeros((b, n, *feat), jnp.float32)
+    out = jax.vmap(lambda o, i, gb: o.at[i].add(gb))(out, flat_idx, flat_g)
+    return out.astype(proto.dtype), None
+
+
+gather_points_f32_grad.defvjp(_gather_fwd, _gather_bwd)
+
+
 def squared_distances(points: jnp.ndarray, centers: jnp.ndarray) -> jnp.ndarray:
     """Pairwise squared distances.
 

@@ -36,9 +36,18 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from ppi_jax.pointcloud import ball_query, farthest_point_sample, gather_points
+from ppi_jax.pointcloud import (
+    ball_query,
+    farthest_point_sample,
+    gather_points,
+    gather_points_f32_grad,
+)
 
 NORMS = ("layer", "group", "none")
+# How the neighbour gather of the features is differentiated: "float32" accumulates the
+# scatter-add of its gradient in float32 (pointcloud.gather_points_f32_grad), "native"
+# leaves it to JAX (a scatter-add in the compute dtype, e.g. bfloat16).
+GATHER_GRADS = ("float32", "native")
 LEVEL_KEYS = frozenset({"num_centroids", "radius", "nsample", "mlp"})
 
 
@@ -84,6 +93,7 @@ class NeighbourhoodDense(nn.Module):
 
     width: int
     dtype: Any = None
+    gather_grad: str = "float32"  # one of GATHER_GRADS
 
     @nn.compact
     def __call__(
@@ -99,7 +109,12 @@ class NeighbourhoodDense(nn.Module):
         h = rel_xyz.astype(dtype) @ kernel[:3].astype(dtype) + bias.astype(dtype)
         if features is not None:
             per_point = features.astype(dtype) @ kernel[3:].astype(dtype)
-            h = h + gather_points(per_point, idx)
+            if self.gather_grad not in GATHER_GRADS:
+                raise ValueError(
+                    f"gather_grad: expected one of {GATHER_GRADS}, got {self.gather_grad!r}"
+                )
+            gather = gather_points_f32_grad if self.gather_grad == "float32" else gather_points
+            h = h + gather(per_point, idx)
         return h
 
 
@@ -115,6 +130,7 @@ class GroupedPointMLP(nn.Module):
     norm: str = "layer"
     num_groups: int = 8
     dtype: Any = None
+    gather_grad: str = "float32"
 
     @nn.compact
     def __call__(
@@ -127,9 +143,9 @@ class GroupedPointMLP(nn.Module):
         """xyz (B, N, 3), features (B, N, C) | None, centers (B, M, 3), idx (B, M, S)
         -> (B, M, mlp[-1])."""
         rel_xyz = (gather_points(xyz, idx) - centers[:, :, None, :]) / self.radius
-        h = NeighbourhoodDense(self.mlp[0], dtype=self.dtype, name="dense_0")(
-            rel_xyz, features, idx
-        )
+        h = NeighbourhoodDense(
+            self.mlp[0], dtype=self.dtype, gather_grad=self.gather_grad, name="dense_0"
+        )(rel_xyz, features, idx)
         h = nn.relu(_normalize(h, self.norm, self.num_groups, self.dtype, "norm_0"))
         for layer, width in enumerate(self.mlp[1:], start=1):
             h = nn.Dense(width, dtype=self.dtype, name=f"dense_{layer}")(h)
@@ -154,6 +170,9 @@ class SetAbstraction(nn.Module):
         its (B, M, N) work memory; see ``pointcloud.ball_query``).
       dtype: optional computation dtype of the MLP (e.g. bfloat16); geometry
         (FPS, ball query) always runs in the dtype of ``xyz``.
+      gather_grad: ``"float32"`` (default) accumulates the gradient of the
+        feature gather in float32, ``"native"`` in the compute dtype
+        (``GATHER_GRADS``; same forward pass).
     """
 
     num_centroids: int
@@ -166,6 +185,7 @@ class SetAbstraction(nn.Module):
     query_chunk_size: int | None = None
     fps_implementation: str = "xla"  # pointcloud.farthest_point_sample(implementation=...)
     dtype: Any = None
+    gather_grad: str = "float32"  # one of GATHER_GRADS
 
     @nn.compact
     def __call__(
@@ -213,6 +233,7 @@ class SetAbstraction(nn.Module):
             norm=self.norm,
             num_groups=self.num_groups,
             dtype=self.dtype,
+            gather_grad=self.gather_grad,
             name="grouped_mlp",
         )(xyz, features, new_xyz, neighbour_idx)
         return new_xyz, new_features
@@ -236,7 +257,7 @@ class PointNet2Encoder(nn.Module):
     Attributes:
       levels: one dict per level with keys num_centroids, radius, nsample, mlp
         (e.g. :func:`paper_levels`).
-      norm, num_groups, remat, query_chunk_size, dtype: as in
+      norm, num_groups, remat, query_chunk_size, dtype, gather_grad: as in
         :class:`SetAbstraction`, shared by all levels.
     """
 
@@ -247,6 +268,7 @@ class PointNet2Encoder(nn.Module):
     query_chunk_size: int | None = None
     fps_implementation: str = "xla"  # pointcloud.farthest_point_sample(implementation=...)
     dtype: Any = None
+    gather_grad: str = "float32"  # one of GATHER_GRADS
 
     @nn.compact
     def __call__(
@@ -270,6 +292,7 @@ class PointNet2Encoder(nn.Module):
                 query_chunk_size=self.query_chunk_size,
                 fps_implementation=self.fps_implementation,
                 dtype=self.dtype,
+                gather_grad=self.gather_grad,
                 name=f"sa_{k}",
             )(xyz, features, valid if k == 0 else None)
         return xyz, features

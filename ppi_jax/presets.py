@@ -52,6 +52,10 @@ def _base() -> ml_collections.ConfigDict:
         dict(num_centroids=1024, radius=0.08, nsample=64, mlp=(128, 128, 288)),
     ]
     c.sa_norm = "layer"
+    # Gradient of the PointNet++ feature gather: "float32" accumulates its scatter-add in
+    # float32 (bfloat16 accumulation stalls: pointcloud.gather_points_f32_grad), "native"
+    # in the compute dtype. Same forward pass.
+    c.sa_gather_grad = "float32"
     # Activation of the token-encoder and output-head MLPs ("gelu" | "relu"); the attention
     # blocks' feed-forward and PointNet++ keep ReLU. ReLU heads can die (model.MLP).
     c.mlp_activation = "gelu"
@@ -146,6 +150,8 @@ def validate(cfg) -> None:
         raise ValueError(f"model.variant={cfg.variant!r}; valid: {tuple(VARIANTS)}")
     if cfg.get("mlp_activation", "gelu") not in MLP_ACTIVATIONS:
         raise ValueError(f"model.mlp_activation={cfg.mlp_activation!r}; valid: {MLP_ACTIVATIONS}")
+    if cfg.get("sa_gather_grad", "float32") not in ("float32", "native"):
+        raise ValueError(f"model.sa_gather_grad={cfg.sa_gather_grad!r}; valid: float32, native")
     unroll = cfg.get("layer_scan_unroll", 1)
     if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 0:
         raise ValueError(f"model.layer_scan_unroll={unroll!r} must be an int >= 0 (0 = all layers)")

@@ -259,7 +259,8 @@ def test_bad_configs_raise():
     with pytest.raises(ValueError, match="divisible by num_heads"):
         presets.validate(c)
     for key, value, match in (("mlp_activation", "tanh", "mlp_activation"),
-                              ("layer_scan_unroll", -1, "layer_scan_unroll")):  # fmt: skip
+                              ("layer_scan_unroll", -1, "layer_scan_unroll"),
+                              ("sa_gather_grad", "bf16", "sa_gather_grad")):  # fmt: skip
         c = presets.model_config("cpu")
         c[key] = value
         with pytest.raises(ValueError, match=match):
@@ -302,6 +303,25 @@ def test_pallas_fps_gives_the_same_loss_and_gradients():
     assert results["xla"][0] == results["pallas"][0]
     for a, b in zip(results["xla"][1], results["pallas"][1], strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_gather_gradient_modes_give_the_same_float32_gradients():
+    # sa_gather_grad only changes how the scatter-add accumulates; in float32 both agree.
+    results = {}
+    for mode in ("float32", "native"):
+        cfg = tiny_config("ppi")
+        cfg.sa_gather_grad = mode
+        pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
+        batch = policy_lib.example_batch(cfg, 2, jax.random.PRNGKey(1))
+        params = jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
+        grad_fn = jax.jit(jax.grad(lambda p, b, pol=pol: pol.loss(p, b, jax.random.PRNGKey(3))[0]))
+        results[mode] = grad_fn(params, batch)
+    sa = results["float32"]["params"]["pointnet2"]
+    assert float(jnp.max(jnp.abs(sa["sa_0"]["grouped_mlp"]["dense_0"]["kernel"]))) > 0
+    for a, b in zip(
+        jax.tree.leaves(results["float32"]), jax.tree.leaves(results["native"]), strict=True
+    ):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
 def test_pose_heads_equal_two_separate_heads():

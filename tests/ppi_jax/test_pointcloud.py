@@ -115,6 +115,44 @@ def test_gather_points_matches_fancy_indexing():
     np.testing.assert_array_equal(out, np.stack([x[b][idx[b]] for b in range(2)]))
 
 
+def _gather_grad(gather, x, idx, ct):
+    return jax.grad(lambda x: jnp.sum(gather(x, idx).astype(jnp.float32) * ct))(x)
+
+
+def test_gather_f32_grad_forward_is_gather_and_gradient_is_the_float32_scatter():
+    rng = np.random.default_rng(3)
+    x16 = jnp.asarray(rng.normal(size=(2, 30, 5)), jnp.bfloat16)
+    idx = jnp.asarray(rng.integers(0, 30, size=(2, 8, 6)))
+    ct = jnp.asarray(rng.normal(size=(2, 8, 6, 5)), jnp.float32)
+    np.testing.assert_array_equal(pc.gather_points_f32_grad(x16, idx), pc.gather_points(x16, idx))
+    got = _gather_grad(pc.gather_points_f32_grad, x16, idx, ct)
+    assert got.dtype == jnp.bfloat16 and got.shape == x16.shape
+    # The cotangent reaching the gather is rounded to the gather's dtype, then summed in f32.
+    g = np.asarray(ct.astype(jnp.bfloat16), np.float32)
+    expected = np.zeros((2, 30, 5), np.float32)
+    for b in range(2):
+        np.add.at(expected[b], np.asarray(idx[b]).reshape(-1), g[b].reshape(-1, 5))
+    np.testing.assert_allclose(np.asarray(got, np.float32), expected, rtol=2**-8, atol=1e-6)
+    # float32 inputs: the same gradient as JAX's own gather.
+    x32 = x16.astype(jnp.float32)
+    np.testing.assert_allclose(
+        _gather_grad(pc.gather_points_f32_grad, x32, idx, ct),
+        _gather_grad(pc.gather_points, x32, idx, ct),
+        rtol=1e-6, atol=1e-6,
+    )  # fmt: skip
+
+
+def test_gather_f32_grad_keeps_many_small_contributions():
+    # 4096 neighbourhoods share one point, each adding 1e-3: a bfloat16 running sum stalls
+    # once the increment falls below half an ulp; the float32 accumulator does not.
+    x = jnp.zeros((1, 2, 1), jnp.bfloat16)
+    idx = jnp.zeros((1, 4096), jnp.int32)
+    ct = jnp.full((1, 4096, 1), 1e-3, jnp.float32)
+    got = float(_gather_grad(pc.gather_points_f32_grad, x, idx, ct)[0, 0, 0])
+    exact = 4096 * float(jnp.asarray(1e-3, jnp.bfloat16))
+    assert abs(got - exact) <= exact * 2**-8  # (jax's own bfloat16 gather gives 0.5 on CPU)
+
+
 # ---------------------------------------------------------------------------
 # farthest_point_sample
 
