@@ -153,14 +153,18 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.demos.num_episodes = 64
         c.train.update(
             batch_size=32,
-            num_steps=1600,
+            # 2400 steps (was 1600 until session 6, whose model change trains a third
+            # faster on CPU): 1600 steps gave 43.8 % (14/32) there, below the 50 % aim.
+            num_steps=2400,
             learning_rate=1e-3,
             warmup_steps=100,
             log_every=50,
             checkpoint_every=400,
             val_batches=4,
         )
-        c.eval.update(num_episodes=32, replan_every=8)
+        # 64 episodes (one batch; CPU rollout batches stay <= 64, README Known issues):
+        # a 95 % interval of about +-12 points instead of +-16.
+        c.eval.update(num_episodes=64, replan_every=8)
     else:
         # Closed-loop success at every checkpoint: keeps a best_success checkpoint.
         c.train.update(num_steps=30_000, checkpoint_every=2_000, eval_every=2_000)
