@@ -21,12 +21,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 
+from experiments.bench_pointnet_ops import timed
 from ppi_jax import presets
 
 
@@ -56,17 +55,6 @@ def attention_calls(cfg) -> list[dict]:
         dict(name="continuous heads, last", lq=h2, lk=ct, count=2),
     ]
     return calls
-
-
-def timed(fn, *args, repeats: int) -> float:
-    """Median milliseconds of ``fn(*args)`` after one compile-and-warm-up call."""
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def bench_call(call, batch, heads, head_dim, dtype, implementation, repeats) -> dict:

@@ -429,6 +429,19 @@ class AttentionBlock(nn.Module):
         return self.ffn(x, cond)
 
 
+def _block(parent) -> AttentionBlock:
+    """The ``AttentionBlock`` named "block" of a stack's layer module (its fields)."""
+    return AttentionBlock(
+        parent.width,
+        parent.num_heads,
+        parent.ffn_hidden,
+        use_adaln=parent.use_adaln,
+        dtype=parent.dtype,
+        attention_implementation=parent.attention_implementation,
+        name="block",
+    )
+
+
 class _ScannedBlock(nn.Module):
     """``AttentionBlock`` with the ``(carry, x) -> (carry, y)`` signature of ``nn.scan``."""
 
@@ -441,16 +454,7 @@ class _ScannedBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, x_pos, cond, mask):
-        block = AttentionBlock(
-            self.width,
-            self.num_heads,
-            self.ffn_hidden,
-            use_adaln=self.use_adaln,
-            dtype=self.dtype,
-            attention_implementation=self.attention_implementation,
-            name="block",
-        )
-        return block(x, x_pos, cond, context_mask=mask), None
+        return _block(self)(x, x_pos, cond, context_mask=mask), None
 
 
 class _PrefixBlock(nn.Module):
@@ -466,16 +470,7 @@ class _PrefixBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, x_pos, cond, mask):
-        block = AttentionBlock(
-            self.width,
-            self.num_heads,
-            self.ffn_hidden,
-            use_adaln=self.use_adaln,
-            dtype=self.dtype,
-            attention_implementation=self.attention_implementation,
-            name="block",
-        )
-        return block(x, x_pos, cond, context_mask=mask, num_queries=self.num_queries)
+        return _block(self)(x, x_pos, cond, context_mask=mask, num_queries=self.num_queries)
 
 
 class AttentionStack(nn.Module):

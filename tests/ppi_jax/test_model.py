@@ -285,37 +285,34 @@ def test_paper_preset_parameter_count_is_close_to_the_authors():
     assert isinstance(pol.module, PPIDenoiser)
 
 
+def _loss_and_grads(**overrides):
+    """(loss, gradients) of the tiny ``ppi`` model with ``overrides`` set on its config."""
+    cfg = tiny_config("ppi")
+    cfg.update(overrides)
+    pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
+    batch = policy_lib.example_batch(cfg, 2, jax.random.PRNGKey(1))
+    params = jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
+    grad_fn = jax.jit(jax.value_and_grad(pol.loss, has_aux=True))
+    (loss, _), grads = grad_fn(params, batch, jax.random.PRNGKey(3))
+    return float(loss), grads
+
+
 @pytest.mark.slow
 def test_pallas_fps_gives_the_same_loss_and_gradients():
     # The model with its FPS as the Pallas kernel (interpreted on CPU; the default "auto"
     # picks it on a GPU) differentiates like the XLA loop: the sampled indices are data,
     # so the loss and every gradient are bit-identical. About a minute on 2 cores.
-    results = {}
-    for impl in ("xla", "pallas"):
-        cfg = tiny_config("ppi")
-        cfg.fps_implementation = impl
-        pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
-        batch = policy_lib.example_batch(cfg, 2, jax.random.PRNGKey(1))
-        params = jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
-        grad_fn = jax.jit(jax.value_and_grad(pol.loss, has_aux=True))
-        (loss, _), grads = grad_fn(params, batch, jax.random.PRNGKey(3))
-        results[impl] = (float(loss), jax.tree.leaves(grads))
+    results = {impl: _loss_and_grads(fps_implementation=impl) for impl in ("xla", "pallas")}
     assert results["xla"][0] == results["pallas"][0]
-    for a, b in zip(results["xla"][1], results["pallas"][1], strict=True):
+    for a, b in zip(
+        jax.tree.leaves(results["xla"][1]), jax.tree.leaves(results["pallas"][1]), strict=True
+    ):
         np.testing.assert_array_equal(a, b)
 
 
 def test_gather_gradient_modes_give_the_same_float32_gradients():
     # sa_gather_grad only changes how the scatter-add accumulates; in float32 both agree.
-    results = {}
-    for mode in ("float32", "native"):
-        cfg = tiny_config("ppi")
-        cfg.sa_gather_grad = mode
-        pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
-        batch = policy_lib.example_batch(cfg, 2, jax.random.PRNGKey(1))
-        params = jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
-        grad_fn = jax.jit(jax.grad(lambda p, b, pol=pol: pol.loss(p, b, jax.random.PRNGKey(3))[0]))
-        results[mode] = grad_fn(params, batch)
+    results = {mode: _loss_and_grads(sa_gather_grad=mode)[1] for mode in ("float32", "native")}
     sa = results["float32"]["params"]["pointnet2"]
     assert float(jnp.max(jnp.abs(sa["sa_0"]["grouped_mlp"]["dense_0"]["kernel"]))) > 0
     for a, b in zip(
