@@ -10,7 +10,8 @@ r 0.04, 32 neighbours; 3072 -> 1024, r 0.08, 64), so that a profile's
 ``pointcloud.first_true_indices`` replaced runs beside it on the same clouds
 (and must return the same neighbours). Also the gradient of the neighbour
 gather wrt the per-point features (a scatter-add, the largest kernel of the
-paper train step's profile) with the gather in bfloat16 and in float32.
+paper train step's profile), accumulated in bfloat16 (JAX's own) and in float32
+(``pointcloud.gather_points_f32_grad``, the model's default).
 Prints a table, writes JSON.
 A benchmark, not a test.
 """
@@ -57,13 +58,13 @@ def timed(fn, *args, repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def gather_grad(dtype):
-    """Gradient of a neighbour gather wrt the per-point features (an XLA scatter-add), the
-    gather done in ``dtype``: f (B, N, C) bfloat16, idx (B, M, S), cotangent (B, M, S, C)."""
+def gather_grad(gather):
+    """Gradient wrt the per-point features of ``gather`` (``pointcloud.gather_points``: a
+    bfloat16 scatter-add; ``gather_points_f32_grad``: the model's default, a float32 one):
+    f (B, N, C) bfloat16, idx (B, M, S), cotangent (B, M, S, C)."""
 
     def loss(f, idx, ct):
-        g = pointcloud.gather_points(f.astype(dtype), idx)
-        return jnp.sum(g.astype(jnp.float32) * ct)
+        return jnp.sum(gather(f, idx).astype(jnp.float32) * ct)
 
     return jax.jit(jax.grad(loss))
 
@@ -84,7 +85,10 @@ def bench_level(batch, n, m, radius, k, channels, repeats, fps_impl, chunk, top_
     group = jax.jit(lambda f, i: pointcloud.gather_points(f, i.reshape(batch, -1)))
     f_c = jax.random.normal(jax.random.PRNGKey(2), (batch, n, channels), jnp.bfloat16)
     ct = jax.random.normal(jax.random.PRNGKey(3), (batch, m, k, channels), jnp.float32)
-    grads = {name: gather_grad(dt) for name, dt in (("bf16", jnp.bfloat16), ("f32", jnp.float32))}
+    grads = {
+        "bf16": gather_grad(pointcloud.gather_points),
+        "f32": gather_grad(pointcloud.gather_points_f32_grad),
+    }
     g16, g32 = (grads[name](f_c, nbr, ct) for name in ("bf16", "f32"))
     # Same sums up to bfloat16 rounding of the accumulation.
     scale = float(jnp.max(jnp.abs(g32.astype(jnp.float32))))
@@ -120,17 +124,17 @@ def main(argv=None):
         "points -> centroids | k | chunk | fps ms | ball query ms | top_k version ms "
         "| gather (128 ch) ms | gather grad, C ch, bf16 ms | f32 ms"
     )
-    for n, m, radius, k, c in LEVELS:
+    for n, m, radius, k, channels in LEVELS:
         for chunk in (int(c) for c in args.chunks.split(",")):
             r = bench_level(
-                args.batch, n, m, radius, k, c, args.repeats, fps_impl, chunk or None,
+                args.batch, n, m, radius, k, channels, args.repeats, fps_impl, chunk or None,
                 top_k=not args.no_top_k,
             )  # fmt: skip
             rows.append(r)
             top = "-" if r["ball_query_top_k_ms"] is None else f"{r['ball_query_top_k_ms']:.2f}"
             print(f"{n} -> {m} | {k} | {chunk or '-'} | {r['fps_ms']:.2f} | "
                   f"{r['ball_query_ms']:.2f} | {top} | {r['gather_128_ms']:.2f} | "
-                  f"{c}: {r['gather_grad_bf16_ms']:.2f} | {r['gather_grad_f32_ms']:.2f}",
+                  f"{channels}: {r['gather_grad_bf16_ms']:.2f} | {r['gather_grad_f32_ms']:.2f}",
                   flush=True)  # fmt: skip
     with open(args.out, "w") as f:
         json.dump({"device": jax.devices()[0].device_kind, "rows": rows}, f, indent=2)

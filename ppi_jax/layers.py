@@ -429,21 +429,9 @@ class AttentionBlock(nn.Module):
         return self.ffn(x, cond)
 
 
-def _block(parent) -> AttentionBlock:
-    """The ``AttentionBlock`` named "block" of a stack's layer module (its fields)."""
-    return AttentionBlock(
-        parent.width,
-        parent.num_heads,
-        parent.ffn_hidden,
-        use_adaln=parent.use_adaln,
-        dtype=parent.dtype,
-        attention_implementation=parent.attention_implementation,
-        name="block",
-    )
-
-
-class _ScannedBlock(nn.Module):
-    """``AttentionBlock`` with the ``(carry, x) -> (carry, y)`` signature of ``nn.scan``."""
+class _StackLayer(nn.Module):
+    """One self-attention ``AttentionBlock`` of a stack, with the ``(carry, x) -> (carry, y)``
+    signature of ``nn.scan``; ``num_queries`` set: outputs for the first tokens only."""
 
     width: int
     num_heads: int
@@ -451,26 +439,20 @@ class _ScannedBlock(nn.Module):
     use_adaln: bool
     dtype: Dtype | None
     attention_implementation: str | None
+    num_queries: int | None = None
 
     @nn.compact
     def __call__(self, x, x_pos, cond, mask):
-        return _block(self)(x, x_pos, cond, context_mask=mask), None
-
-
-class _PrefixBlock(nn.Module):
-    """A self-attention ``AttentionBlock`` that outputs only its first ``num_queries`` tokens."""
-
-    width: int
-    num_heads: int
-    ffn_hidden: int
-    use_adaln: bool
-    dtype: Dtype | None
-    attention_implementation: str | None
-    num_queries: int
-
-    @nn.compact
-    def __call__(self, x, x_pos, cond, mask):
-        return _block(self)(x, x_pos, cond, context_mask=mask, num_queries=self.num_queries)
+        block = AttentionBlock(
+            self.width,
+            self.num_heads,
+            self.ffn_hidden,
+            use_adaln=self.use_adaln,
+            dtype=self.dtype,
+            attention_implementation=self.attention_implementation,
+            name="block",
+        )
+        return block(x, x_pos, cond, context_mask=mask, num_queries=self.num_queries), None
 
 
 class AttentionStack(nn.Module):
@@ -536,22 +518,20 @@ class AttentionStack(nn.Module):
             self.attention_implementation,
         )
         num_scanned = self.num_layers - 1 if self.prefix_outputs else self.num_layers
+        layer_cls = nn.remat(_StackLayer) if self.remat else _StackLayer
         if num_scanned > 0:
-            block_cls = nn.remat(_ScannedBlock) if self.remat else _ScannedBlock
-            unroll = self.unroll
             scanned = nn.scan(
-                block_cls,
+                layer_cls,
                 # Sown attention weights stack on the layer axis too: (num_layers, B, H, L, L).
                 variable_axes={"params": 0, "intermediates": 0},
                 split_rngs={"params": True},
                 in_axes=(nn.broadcast, nn.broadcast, nn.broadcast),
                 length=num_scanned,
-                unroll=num_scanned if unroll <= 0 else min(unroll, num_scanned),
+                unroll=num_scanned if self.unroll <= 0 else min(self.unroll, num_scanned),
             )
             x, _ = scanned(*args, name="layers")(x, x_pos, cond, mask)
         if self.prefix_outputs:
-            last_cls = nn.remat(_PrefixBlock) if self.remat else _PrefixBlock
-            x = last_cls(*args, num_outputs, name="last")(x, x_pos, cond, mask)
+            x, _ = layer_cls(*args, num_outputs, name="last")(x, x_pos, cond, mask)
         return x
 
 

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import ml_collections
 
+from ppi_jax.pointnet2 import GATHER_GRADS
+
 VARIANTS = {
     # name: (use_pointflow, use_keypose, use_continuous)
     "ppi": (True, True, True),
@@ -144,17 +146,21 @@ def stages(cfg) -> tuple[bool, bool, bool]:
     return VARIANTS[cfg.variant]
 
 
+def _check_unroll(value, name: str, what: str) -> None:
+    """An unroll setting is an int >= 0 (0 = all ``what``); bools are refused."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise ValueError(f"{name}={value!r} must be an int >= 0 (0 = all {what})")
+
+
 def validate(cfg) -> None:
     """Raises ValueError naming the field when a model config is inconsistent."""
     if cfg.variant not in VARIANTS:
         raise ValueError(f"model.variant={cfg.variant!r}; valid: {tuple(VARIANTS)}")
     if cfg.get("mlp_activation", "gelu") not in MLP_ACTIVATIONS:
         raise ValueError(f"model.mlp_activation={cfg.mlp_activation!r}; valid: {MLP_ACTIVATIONS}")
-    if cfg.get("sa_gather_grad", "float32") not in ("float32", "native"):
-        raise ValueError(f"model.sa_gather_grad={cfg.sa_gather_grad!r}; valid: float32, native")
-    unroll = cfg.get("layer_scan_unroll", 1)
-    if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 0:
-        raise ValueError(f"model.layer_scan_unroll={unroll!r} must be an int >= 0 (0 = all layers)")
+    if cfg.get("sa_gather_grad", "float32") not in GATHER_GRADS:
+        raise ValueError(f"model.sa_gather_grad={cfg.sa_gather_grad!r}; valid: {GATHER_GRADS}")
+    _check_unroll(cfg.get("layer_scan_unroll", 1), "model.layer_scan_unroll", "layers")
     if cfg.width % cfg.num_heads:
         raise ValueError(f"model.width={cfg.width} is not divisible by num_heads={cfg.num_heads}")
     if cfg.width % 6:
@@ -192,9 +198,7 @@ def validate(cfg) -> None:
     d = cfg.diffusion
     if d.sampler not in ("ddpm", "ddim"):
         raise ValueError(f"model.diffusion.sampler={d.sampler!r}; valid: ddpm, ddim")
-    su = d.get("sample_unroll", 1)
-    if not isinstance(su, int) or isinstance(su, bool) or su < 0:
-        raise ValueError(f"model.diffusion.sample_unroll={su!r} must be an int >= 0 (0 = all)")
+    _check_unroll(d.get("sample_unroll", 1), "model.diffusion.sample_unroll", "steps")
     if not 1 <= d.num_inference_steps <= d.num_train_steps:
         raise ValueError(
             f"model.diffusion.num_inference_steps={d.num_inference_steps} must be in "

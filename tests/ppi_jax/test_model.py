@@ -265,6 +265,10 @@ def test_bad_configs_raise():
         c[key] = value
         with pytest.raises(ValueError, match=match):
             presets.validate(c)
+    c = presets.model_config("cpu")
+    c.diffusion.sample_unroll = True  # a bool is not an unroll count
+    with pytest.raises(ValueError, match="sample_unroll"):
+        presets.validate(c)
 
 
 def test_paper_preset_parameter_count_is_close_to_the_authors():
