@@ -6,7 +6,11 @@
 
 Each ``--what`` entry is ``grad:PRESET:BATCH`` (the jitted loss and gradient
 of the training step, random weights and a random batch of the real shapes)
-or ``sample:PRESET:BATCH:SAMPLER:STEPS`` (one jitted ``sample`` call). The
+or ``sample:PRESET:BATCH:SAMPLER:STEPS`` (one jitted ``sample`` call) or
+``env:TASK:BATCH:PART`` (an envs_mjx scene from batched reset states, PART
+``physics``: the task's substeps of ``vmap(mjx.step)`` in a scan, or
+``control``: one ``vmap(env.step)``, the same substeps plus grasp logic and the
+point-cloud observation; its source lines are MJX's own, ``mjx/_src``). The
 function is compiled, warmed up, then run ``--repeats`` times inside
 ``jax.profiler.trace``. The trace's device events (host thunk events on a CPU)
 are matched to the optimised HLO's instructions and summed by the Python
@@ -40,6 +44,9 @@ _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
 _FIELD = re.compile(r'(\w+)=("(?:[^"\\]|\\.)*"|\d+)')
 _TABLE_ROW = re.compile(r'^(\d+) (?:"(.*)"|\{(.*)\})$')
 _PROJECT_DIRS = ("ppi_jax", "envs_mjx", "experiments")
+# env entries: the innermost MJX frame names the physics stage (collision, solver, ...).
+_ENV_DIRS = ("mjx/_src", "envs_mjx")
+ENV_PARTS = ("physics", "control")
 
 
 def _stack_tables(lines: list[str]) -> dict[str, dict[int, object]]:
@@ -59,9 +66,9 @@ def _stack_tables(lines: list[str]) -> dict[str, dict[int, object]]:
     return tables
 
 
-def _frame_location(tables, frame_id: int) -> str | None:
-    """'file.py:LINE' of the innermost frame of ``frame_id``'s stack that lies in this
-    project (the innermost frame at all if none does)."""
+def _frame_location(tables, frame_id: int, dirs=_PROJECT_DIRS) -> str | None:
+    """'file.py:LINE' of the innermost frame of ``frame_id``'s stack that lies in one of
+    ``dirs`` (this project by default; the innermost frame at all if none does)."""
     frames, locs = tables.get("StackFrames", {}), tables.get("FileLocations", {})
     files = tables.get("FileNames", {})
     first, seen = None, set()
@@ -72,15 +79,16 @@ def _frame_location(tables, frame_id: int) -> str | None:
         path = files.get(int(loc.get("file_name_id", 0)), "?")
         here = f"{os.path.basename(path)}:{loc.get('line', '?')}"
         first = first or here
-        if any(f"/{d}/" in f"/{path}" for d in _PROJECT_DIRS):
+        if any(f"/{d}/" in f"/{path}" for d in dirs):
             return here
         # The dump prints each parent as its id + 1 (0 + 1 for a root frame).
         frame_id = int(frame.get("parent_frame_id", 1)) - 1
     return first
 
 
-def hlo_sources(hlo_text: str) -> dict[str, dict[str, str]]:
-    """Instruction name -> its metadata (op_name, and ``where``: 'file.py:LINE')."""
+def hlo_sources(hlo_text: str, dirs=_PROJECT_DIRS) -> dict[str, dict[str, str]]:
+    """Instruction name -> its metadata (op_name, and ``where``: 'file.py:LINE', the
+    innermost frame in ``dirs``)."""
     lines = hlo_text.splitlines()
     tables = _stack_tables(lines)
     out = {}
@@ -90,7 +98,7 @@ def hlo_sources(hlo_text: str) -> dict[str, dict[str, str]]:
             continue
         meta = {k: v.strip('"') for k, v in _FIELD.findall(m.group(2))}
         if "stack_frame_id" in meta:
-            meta["where"] = _frame_location(tables, int(meta["stack_frame_id"]))
+            meta["where"] = _frame_location(tables, int(meta["stack_frame_id"]), dirs)
         elif "source_file" in meta:
             meta["where"] = (
                 f"{os.path.basename(meta['source_file'])}:{meta.get('source_line', '?')}"
@@ -212,9 +220,38 @@ def add_override_flag(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def build_env(task: str, batch: int, part: str):
+    """(jitted fn, args, label) of an ``env:TASK:BATCH:PART`` entry (module docstring)."""
+    from mujoco import mjx
+
+    from envs_mjx import registry
+    from envs_mjx.rollout import episode_keys
+
+    if part not in ENV_PARTS:
+        raise SystemExit(f"env entry: PART must be one of {ENV_PARTS}, got {part!r}")
+    env = registry.load(task)
+    states = jax.block_until_ready(
+        jax.jit(jax.vmap(env.reset))(episode_keys(jax.random.key(0), batch))
+    )
+    if part == "physics":
+        step = jax.vmap(mjx.step, in_axes=(None, 0))
+
+        def physics(data):
+            body = lambda d, _: (step(env.mjx_model, d), None)  # noqa: E731
+            return jax.lax.scan(body, data, length=env.substeps)[0]
+
+        return jax.jit(physics), (states.data,), f"env_{task}_b{batch}_physics{env.substeps}"
+    hold = states.obs["proprio"]  # (B, 2, 8): target = where the hands are
+    return jax.jit(jax.vmap(env.step)), (states, hold), f"env_{task}_b{batch}_control"
+
+
 def build(entry: str, dtype: str, attention: str | None, overrides: list[str] = ()):
     """(jitted fn, args, label) for one ``--what`` entry."""
     parts = entry.split(":")
+    if parts[0] == "env":
+        if len(parts) != 4:
+            raise SystemExit(f"--what entry {entry!r}: expected env:TASK:BATCH:PART")
+        return build_env(parts[1], int(parts[2]), parts[3])
     kind, preset, batch = parts[0], parts[1], int(parts[2])
     cfg = presets.model_config(preset)
     apply_overrides(cfg, overrides)
@@ -238,7 +275,8 @@ def build(entry: str, dtype: str, attention: str | None, overrides: list[str] = 
         fn = jax.jit(lambda p, o, k: pol.sample(p, o, k, sampler=sampler, steps=steps))
         return fn, (params, obs, key), f"sample_{preset}_b{batch}_{sampler}{steps}"
     raise SystemExit(
-        f"--what entry {entry!r}: expected grad:PRESET:B or sample:PRESET:B:SAMPLER:STEPS"
+        f"--what entry {entry!r}: expected grad:PRESET:B, sample:PRESET:B:SAMPLER:STEPS "
+        "or env:TASK:B:PART"
     )
 
 
@@ -247,7 +285,9 @@ def profile_entry(entry: str, args) -> dict:
     t0 = time.perf_counter()
     compiled = fn.lower(*fn_args).compile()
     compile_s = time.perf_counter() - t0
-    sources = hlo_sources(compiled.as_text())
+    sources = hlo_sources(
+        compiled.as_text(), _ENV_DIRS if entry.startswith("env:") else _PROJECT_DIRS
+    )
     jax.block_until_ready(compiled(*fn_args))
     jax.block_until_ready(compiled(*fn_args))
     trace_dir = os.path.join(args.out, label)

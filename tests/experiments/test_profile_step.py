@@ -63,3 +63,10 @@ def test_overrides_parse_json_and_reject_unknown_keys():
         ps.apply_overrides(cfg, ["diffusion.no_such_key=1"])
     with pytest.raises(SystemExit, match="KEY=VALUE"):
         ps.apply_overrides(cfg, ["width.x=1"])
+
+
+def test_env_entries_are_checked_before_any_work():
+    with pytest.raises(SystemExit, match="env:TASK:BATCH:PART"):
+        ps.build("env:lift_ball:4", "float32", None)
+    with pytest.raises(SystemExit, match="PART must be one of"):
+        ps.build("env:lift_ball:4:render", "float32", None)
