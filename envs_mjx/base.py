@@ -102,6 +102,9 @@ def common_config() -> ml_collections.ConfigDict:
     c.physics_dt = 0.005  # s per physics step
     c.solver_iterations = 6
     c.ls_iterations = 8
+    # MJX constraint rows for at most this many contacts (the most penetrating; 0: one per
+    # candidate contact, e.g. 122 slots in lift_tray of which its expert uses <= 24).
+    c.max_contact_points = 0
     c.max_episode_steps = 100
     c.num_points = 2048
     c.camera_width = 48
@@ -421,6 +424,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         timestep=config.physics_dt,
         solver_iterations=config.solver_iterations,
         ls_iterations=config.ls_iterations,
+        max_contact_points=config.max_contact_points,
     )
     if variant.object_rgb is not None:
         variants.recolor(mj_model, si.geom_segment, 3 + task.tracked_object, variant.object_rgb)

@@ -172,7 +172,9 @@ def _get_state(model: mujoco.MjModel, data: mujoco.MjData, spec) -> np.ndarray:
 
 
 def run_benchmark(args: argparse.Namespace) -> dict:
-    overrides = {} if args.num_points is None else {"num_points": args.num_points}
+    overrides = dict(args.set)
+    if args.num_points is not None:
+        overrides["num_points"] = args.num_points
     start = time.perf_counter()
     env = registry.load(args.task, **overrides)
     load_s = time.perf_counter() - start
@@ -213,6 +215,7 @@ def run_benchmark(args: argparse.Namespace) -> dict:
         "physics_dt": float(env.mj_model.opt.timestep),
         "control_dt": float(env.control_dt),
         "env_load_s": load_s,
+        "env_overrides": overrides,
         "rows": rows,
     }
 
@@ -263,6 +266,17 @@ def parse_batches(text: str) -> list[int]:
     return batches
 
 
+def parse_override(text: str) -> tuple[str, object]:
+    """``"max_contact_points=48"`` -> ("max_contact_points", 48); the env checks the key."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--set wants KEY=VALUE; got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -275,6 +289,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--control_steps", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--num_points", type=int, default=None, help="env override")
+    parser.add_argument("--set", action="append", default=[], type=parse_override,
+                        metavar="KEY=VALUE",
+                        help="env config override, e.g. --set max_contact_points=48 "
+                        "(repeatable; values parsed as JSON where they parse)")  # fmt: skip
     parser.add_argument("--c_threads", type=int, default=2, help="0 skips C MuJoCo")
     parser.add_argument("--c_on_accelerator", action="store_true",
                         help="also run the C MuJoCo baseline when JAX is on a GPU")  # fmt: skip
