@@ -42,7 +42,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from ppi_jax import checkpoint, data, presets
+from ppi_jax import augment, checkpoint, data, presets
 from ppi_jax import policy as policy_lib
 
 TRAIN_SECTIONS = ("seed", "model", "data", "train")
@@ -95,6 +95,9 @@ def default_config() -> ml_collections.ConfigDict:
             # checkpoint_every; 0: never) through the caller's ``evaluate``.
             eval_every=0,
             val_batches=16,  # cap on validation batches per evaluation
+            # Std (world units) of Gaussian noise on the observed hand positions of each
+            # training batch (ppi_jax.augment.perturb_proprio); 0: none. Not in validation.
+            proprio_noise=0.0,
             progress=True,  # tqdm bar
             async_checkpoint=True,
         )
@@ -193,6 +196,7 @@ def validate_config(config, num_devices: int | None = None) -> None:
     _number(t.weight_decay, "train.weight_decay", lo=0.0)
     _number(t.end_lr_fraction, "train.end_lr_fraction", lo=0.0, hi=1.0)
     _number(t.ema_power, "train.ema_power", lo=0.0, lo_open=True)
+    _number(t.proprio_noise, "train.proprio_noise", lo=0.0)
     for name in ("progress", "async_checkpoint"):
         if not isinstance(t[name], bool):
             raise ValueError(f"config.train.{name} must be a bool, got {t[name]!r}")
@@ -239,16 +243,26 @@ def ema_decay(step, power: float, max_decay: float):
     return jnp.minimum(max_decay, 1.0 - (1.0 + step) ** (-power))
 
 
+# Folded into a step's key for its input augmentation (the loss keeps the step key itself,
+# so runs without augmentation draw exactly the noise they drew before it existed).
+AUGMENT_KEY_SALT = 0xA06
+
+
 def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, train_key):
     """``step(state, batch) -> (state, metrics)``, not yet jitted.
 
-    ``loss_fn(params, batch, key) -> (loss, metrics)`` (``Policy.loss``).
+    ``loss_fn(params, batch, key) -> (loss, metrics)`` (``Policy.loss``). With
+    ``t.proprio_noise > 0`` the batch's proprio positions are perturbed first
+    (``augment.perturb_proprio``).
     """
     schedule = learning_rate_schedule(t)
     power, max_decay = float(t.ema_power), float(t.ema_max)
+    proprio_noise = float(t.get("proprio_noise", 0.0))
 
     def step(state: TrainState, batch: dict):
         key = jax.random.fold_in(train_key, state.step)
+        aug_key = jax.random.fold_in(key, AUGMENT_KEY_SALT)
+        batch = augment.perturb_proprio(batch, aug_key, proprio_noise)
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (_, metrics), grads = grad_fn(state.params, batch, key)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)

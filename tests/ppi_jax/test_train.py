@@ -273,6 +273,41 @@ def test_ema_step_formula_in_the_train_step():
     assert int(state.step) == 2 and float(m2["ema_decay"]) == pytest.approx(d)
 
 
+def test_proprio_noise_reaches_the_loss_only_through_the_positions():
+    """The train step's loss sees proprio xyz moved by ~N(0, std^2), everything else as given;
+    std 0 feeds the batch unchanged (same loss key too: runs without noise are as before)."""
+    seen = {}
+
+    def loss_fn(params, batch, key):
+        seen["proprio"], seen["key"] = batch["proprio"], key
+        loss = jnp.sum(params["w"] ** 2) + 0.0 * jnp.sum(batch["proprio"])
+        return loss, {"loss": loss}
+
+    params = {"w": jnp.ones(2)}
+    batch = {"proprio": jnp.tile(jnp.arange(8.0), (512, 2, 1))}
+    out = {}
+    for std in (0.0, 0.02):
+        t = train.default_config().train
+        t.update(warmup_steps=0, num_steps=10, proprio_noise=std)
+        tx = train.make_optimizer(t)
+        state = train.TrainState(jnp.int32(0), params, params, tx.init(params))
+        step = train.make_train_step(loss_fn, tx, t, jax.random.PRNGKey(0))
+        jax.block_until_ready(step(state, batch))  # unjitted: `seen` holds concrete arrays
+        out[std] = (np.asarray(seen["proprio"]), np.asarray(jax.random.key_data(seen["key"])))
+    np.testing.assert_array_equal(out[0.0][0], batch["proprio"])
+    np.testing.assert_array_equal(out[0.0][1], out[0.02][1])  # same loss key
+    delta = out[0.02][0] - np.asarray(batch["proprio"])
+    assert np.all(delta[..., 3:] == 0)  # quaternion and openness exact
+    assert abs(delta[..., :3].std() - 0.02) < 0.002 and abs(delta[..., :3].mean()) < 0.002
+
+
+def test_perturb_proprio_refuses_a_negative_std():
+    from ppi_jax import augment
+
+    with pytest.raises(ValueError, match=">= 0"):
+        augment.perturb_proprio({"proprio": jnp.zeros((1, 2, 8))}, jax.random.PRNGKey(0), -0.1)
+
+
 def _config_with(store="x.zarr", **edits):
     c = tiny_config(store)
     for dotted, value in edits.items():
@@ -287,6 +322,7 @@ def _config_with(store="x.zarr", **edits):
         ({"train__batch_size": 0}, r"train.batch_size=0 must be >= 1"),
         ({"train__learning_rate": -1.0}, r"train.learning_rate=-1.0 must be > 0"),
         ({"train__b2": 1.0}, r"train.b2=1.0 must be < 1"),
+        ({"train__proprio_noise": -0.01}, r"train.proprio_noise=-0.01 must be >= 0"),
         ({"train__warmup_steps": 50}, r"warmup_steps=50 must be < num_steps=12"),
         ({"train__checkpoint_every": 0}, r"train.checkpoint_every=0 must be >= 1"),
         ({"data__val_fraction": 1.0}, r"data.val_fraction=1.0 must be <= 0.99"),
