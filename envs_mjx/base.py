@@ -105,6 +105,9 @@ def common_config() -> ml_collections.ConfigDict:
     # MJX constraint rows for at most this many contacts (the most penetrating; 0: one per
     # candidate contact, e.g. 122 slots in lift_tray of which its expert uses <= 24).
     c.max_contact_points = 0
+    # MJX broad phase: each collision function on at most this many geom pairs (the nearest
+    # by bounding sphere; 0: all candidate pairs, e.g. 19 box-box pairs in lift_tray).
+    c.max_geom_pairs = 0
     c.max_episode_steps = 100
     c.num_points = 2048
     c.camera_width = 48
@@ -425,6 +428,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         solver_iterations=config.solver_iterations,
         ls_iterations=config.ls_iterations,
         max_contact_points=config.max_contact_points,
+        max_geom_pairs=config.max_geom_pairs,
     )
     if variant.object_rgb is not None:
         variants.recolor(mj_model, si.geom_segment, 3 + task.tracked_object, variant.object_rgb)

@@ -104,19 +104,26 @@ def default_cameras(width: int = 48, height: int = 48) -> tuple[CameraSpec, ...]
 
 
 def new_spec(
-    timestep: float, solver_iterations: int, ls_iterations: int, max_contact_points: int = 0
+    timestep: float,
+    solver_iterations: int,
+    ls_iterations: int,
+    max_contact_points: int = 0,
+    max_geom_pairs: int = 0,
 ) -> mujoco.MjSpec:
     """An empty spec with the simulation options this benchmark uses (radians, Newton).
 
-    ``max_contact_points > 0`` adds MJX's ``max_contact_points`` numeric: of the contacts
-    of all candidate geom pairs, only that many (the most penetrating) get constraint rows,
-    which shrinks the solver's problem; 0 keeps one slot per candidate contact. C MuJoCo
-    ignores it.
+    Two MJX numerics (C MuJoCo ignores both), 0 leaving them out:
+    ``max_contact_points``: of the contacts of all candidate geom pairs (per condim), only
+    that many, the most penetrating, get constraint rows, which shrinks the solver's
+    problem; ``max_geom_pairs``: each collision function runs on at most that many pairs of
+    its geom types, the nearest by bounding sphere (a broad phase), instead of on all.
     """
-    if isinstance(max_contact_points, bool) or not isinstance(max_contact_points, int):
-        raise ValueError(f"max_contact_points must be an int >= 0; got {max_contact_points!r}")
-    if max_contact_points < 0:
-        raise ValueError(f"max_contact_points must be >= 0 (0: no cap); got {max_contact_points}")
+    for name, value in (
+        ("max_contact_points", max_contact_points),
+        ("max_geom_pairs", max_geom_pairs),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"{name} must be an int >= 0 (0: no cap); got {value!r}")
     spec = mujoco.MjSpec()
     spec.modelname = "bimanual_panda"
     spec.compiler.degree = False
@@ -128,8 +135,12 @@ def new_spec(
     spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
     # mjx.ray needs at least one material in the model.
     spec.add_material(name=DUMMY_MATERIAL)
-    if max_contact_points:
-        spec.add_numeric(name="max_contact_points", data=[float(max_contact_points)])
+    for name, value in (
+        ("max_contact_points", max_contact_points),
+        ("max_geom_pairs", max_geom_pairs),
+    ):
+        if value:
+            spec.add_numeric(name=name, data=[float(value)])
     return spec
 
 
@@ -252,6 +263,7 @@ def build_scene(
     solver_iterations: int = 6,
     ls_iterations: int = 8,
     max_contact_points: int = 0,
+    max_geom_pairs: int = 0,
     arm_kwargs: dict | None = None,
 ) -> tuple[mujoco.MjModel, SceneInfo]:
     """Compiles table, arms and the task's objects; returns the model and its indices.
@@ -265,10 +277,10 @@ def build_scene(
         ``SceneInfo.task_joint_names``.
       timestep: physics step (s).
       solver_iterations, ls_iterations: constraint solver budget (static in MJX).
-      max_contact_points: MJX contact cap (``new_spec``); 0: none.
+      max_contact_points, max_geom_pairs: MJX contact caps (``new_spec``); 0: none.
       arm_kwargs: extra keyword arguments of ``robot.add_panda_arm`` (gains, damping).
     """
-    spec = new_spec(timestep, solver_iterations, ls_iterations, max_contact_points)
+    spec = new_spec(timestep, solver_iterations, ls_iterations, max_contact_points, max_geom_pairs)
     add_table(spec)
     arms = []
     for prefix, base in zip(ARM_PREFIXES, ARM_BASES, strict=True):

@@ -39,6 +39,7 @@ from mujoco import mjx
 
 from envs_mjx import registry
 from envs_mjx.rollout import episode_keys
+from experiments.overrides import parse_override
 
 # Controls held constant in the C rollouts: actuators, weld switches, mocap targets.
 C_CONTROL_SPEC = (
@@ -264,17 +265,6 @@ def parse_batches(text: str) -> list[int]:
             f"--batches wants positive ints like 1,16,64; got {text!r}"
         )
     return batches
-
-
-def parse_override(text: str) -> tuple[str, object]:
-    """``"max_contact_points=48"`` -> ("max_contact_points", 48); the env checks the key."""
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"--set wants KEY=VALUE; got {text!r}")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -57,6 +57,7 @@ from envs_mjx import metrics as env_metrics
 from envs_mjx import variants as env_variants
 from envs_mjx import video
 from envs_mjx.rollout import episode_keys, expert_policy, rollout_episodes
+from experiments.overrides import parse_override
 from ppi_jax import evaluation
 
 DEFAULT_VARIANT = "default"
@@ -78,13 +79,14 @@ def load_run_config(workdir: str):
         return ml_collections.ConfigDict(json.load(f))
 
 
-def make_env(task: str, variant: str = DEFAULT_VARIANT, run_config=None):
+def make_env(task: str, variant: str = DEFAULT_VARIANT, run_config=None, overrides=None):
     """The env of ``task``; with a run config, the one its demonstrations used.
 
     For the run's own task the env config stored with its demonstrations
     (``config.data.path``) is used when the store exists; otherwise, and for
     other tasks, the task default with the run's cloud size. A variant other
-    than ``default`` is passed as the env config override ``variant=<name>``.
+    than ``default`` is passed as the env config override ``variant=<name>``;
+    ``overrides`` (a dict of env config keys, ``--env_set``) come last.
     """
     from envs_mjx import registry
 
@@ -101,8 +103,8 @@ def make_env(task: str, variant: str = DEFAULT_VARIANT, run_config=None):
             env_config = zarr.open_group(data_path, mode="r").attrs.get("env_config")
         if env_config is None and "demos" in run_config:
             env_config = {"num_points": int(run_config.demos.num_points)}
-    overrides = {} if variant == DEFAULT_VARIANT else {"variant": variant}
-    return registry.load(task, config=env_config, **overrides)
+    extra = {} if variant == DEFAULT_VARIANT else {"variant": variant}
+    return registry.load(task, config=env_config, **extra, **dict(overrides or {}))
 
 
 # Policy functions are pure functions of the policy spec (model_config.json +
@@ -489,6 +491,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="env steps per episode (default: the env's episode limit)",
     )
     parser.add_argument("--which", default=None, help="checkpoint: best | latest | a step")
+    parser.add_argument("--env_set", action="append", default=[], type=parse_override,
+                        metavar="KEY=VALUE",
+                        help="env config override for every task, e.g. --env_set "
+                        "max_contact_points=48 (repeatable)")  # fmt: skip
     parser.add_argument("--out", default="", help="results go to OUT/eval (default: workdir)")
     parser.add_argument("--no_progress", action="store_true", help="hide the progress bar")
     parser.add_argument(
@@ -562,7 +568,8 @@ def prepare(args) -> dict:
     video_size = parse_size(args.video_size)
     if args.videos:
         video.check_video_path(f"episode.{args.video_format}")
-    envs = [(task, variant, make_env(task, variant, run_config))
+    env_set = dict(args.env_set)
+    envs = [(task, variant, make_env(task, variant, run_config, env_set))
             for task in tasks for variant in env_variants.expand(args.variants)]  # fmt: skip
     if args.videos:
         for task, _, env in envs:

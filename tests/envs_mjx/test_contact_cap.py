@@ -60,3 +60,5 @@ def test_bad_caps_are_refused():
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="max_contact_points"):
             scene.new_spec(0.005, 6, 8, bad)
+        with pytest.raises(ValueError, match="max_geom_pairs"):
+            scene.new_spec(0.005, 6, 8, 0, bad)
