@@ -161,6 +161,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             log_every=50,
             checkpoint_every=400,
             val_batches=4,
+            # 2 cm of noise on the observed hand positions: without it this run's
+            # closed-loop success fell as training went on (in-training success of seed 0,
+            # 32 episodes, at steps 400..2400: 53/62/38/31/44/34 %) while the validation loss
+            # kept falling: the policy extrapolated its own proprio ("copycat"). With it:
+            # 72/78/66/84/91/81 % (ppi_jax.augment; README "Training").
+            proprio_noise=0.02,
         )
         # 64 episodes (one batch; CPU rollout batches stay <= 64, README Known issues):
         # a 95 % interval of about +-12 points instead of +-16.
