@@ -54,6 +54,7 @@ def plot_training(workdir: str, out: str | None = None, title: str | None = None
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     handles, labels = ax.get_legend_handles_labels()
+    top = ax  # the legend goes on the top-most axes, so no curve is drawn over it
     if "success_rate" in curves:
         ax2 = ax.twinx()
         steps, rates = curves["success_rate"]
@@ -62,7 +63,8 @@ def plot_training(workdir: str, out: str | None = None, title: str | None = None
         ax2.set_ylim(-2, 102)
         h2, l2 = ax2.get_legend_handles_labels()
         handles, labels = handles + h2, labels + l2
-    ax.legend(handles, labels, loc="upper right", fontsize=8)
+        top = ax2
+    top.legend(handles, labels, loc="center right", fontsize=8)
     ax.set_title(title or os.path.basename(os.path.abspath(workdir)))
     fig.tight_layout()
     fig.savefig(out)
