@@ -87,7 +87,7 @@ def toy_env():
 def patched_env(monkeypatch, toy_env):
     calls = []
 
-    def make_env(task, variant=evaluate.DEFAULT_VARIANT, run_config=None):
+    def make_env(task, variant=evaluate.DEFAULT_VARIANT, run_config=None, overrides=None):
         calls.append((task, variant))
         return toy_env
 
@@ -104,7 +104,7 @@ def read_report(directory, name="lift_ball"):
 def ppi_runs(workdir, toy_env, tmp_path_factory):
     """The CLI twice with one seed, once with another (one compilation in all)."""
     mp = pytest.MonkeyPatch()
-    mp.setattr(evaluate, "make_env", lambda task, variant="default", run_config=None: toy_env)
+    mp.setattr(evaluate, "make_env", lambda task, *args, **kwargs: toy_env)
     outs = [str(tmp_path_factory.mktemp(f"out{i}")) for i in range(3)]
     try:
         for out, seed in zip(outs, (5, 5, 6), strict=True):
@@ -280,8 +280,7 @@ def expert_flags(out, *extra):
 
 
 def test_expert_cli_writes_videos_and_the_same_report(filmed_env, monkeypatch, tmp_path, capsys):
-    monkeypatch.setattr(evaluate, "make_env", lambda task, variant="default", run_config=None:
-                        filmed_env)  # fmt: skip
+    monkeypatch.setattr(evaluate, "make_env", lambda task, *args, **kwargs: filmed_env)
     assert evaluate.main(expert_flags(tmp_path / "plain")) == 0
     assert not (tmp_path / "plain" / "videos").exists()  # no video unless asked
     flags = expert_flags(tmp_path / "filmed", "--videos", "2", "--video_size", "32x24")
