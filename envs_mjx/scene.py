@@ -118,10 +118,8 @@ def new_spec(
     problem; ``max_geom_pairs``: each collision function runs on at most that many pairs of
     its geom types, the nearest by bounding sphere (a broad phase), instead of on all.
     """
-    for name, value in (
-        ("max_contact_points", max_contact_points),
-        ("max_geom_pairs", max_geom_pairs),
-    ):
+    caps = {"max_contact_points": max_contact_points, "max_geom_pairs": max_geom_pairs}
+    for name, value in caps.items():
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise ValueError(f"{name} must be an int >= 0 (0: no cap); got {value!r}")
     spec = mujoco.MjSpec()
@@ -135,10 +133,7 @@ def new_spec(
     spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
     # mjx.ray needs at least one material in the model.
     spec.add_material(name=DUMMY_MATERIAL)
-    for name, value in (
-        ("max_contact_points", max_contact_points),
-        ("max_geom_pairs", max_geom_pairs),
-    ):
+    for name, value in caps.items():
         if value:
             spec.add_numeric(name=name, data=[float(value)])
     return spec
