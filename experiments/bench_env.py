@@ -77,15 +77,19 @@ def reset_states(env, batch: int, seed: int):
     return jax.block_until_ready(jax.jit(jax.vmap(env.reset))(keys))
 
 
-def bench_physics(env, data, steps: int, repeats: int) -> dict:
-    """MJX physics alone: scan of a vmapped ``mjx.step`` over ``steps`` steps."""
-    model = env.mjx_model
+def physics_scan(model: mjx.Model, steps: int) -> Callable:
+    """``run(data) -> data``: ``steps`` steps of ``vmap(mjx.step)`` over a (B,) batch, a scan."""
     batched_step = jax.vmap(mjx.step, in_axes=(None, 0))
 
     def run(data):
         return jax.lax.scan(lambda d, _: (batched_step(model, d), None), data, length=steps)[0]
 
-    compiled, compile_s = compile_timed(run, data)
+    return run
+
+
+def bench_physics(env, data, steps: int, repeats: int) -> dict:
+    """MJX physics alone: scan of a vmapped ``mjx.step`` over ``steps`` steps."""
+    compiled, compile_s = compile_timed(physics_scan(env.mjx_model, steps), data)
     final = jax.block_until_ready(compiled(data))  # warm-up
     seconds = timed_median(lambda: compiled(data), repeats)
     batch = int(data.qpos.shape[0])

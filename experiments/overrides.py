@@ -15,7 +15,12 @@ def parse_override(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep or not key:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE; got {text!r}")
+    return key, parse_value(value)
+
+
+def parse_value(text: str) -> object:
+    """The JSON value ``text`` spells (``"48"`` -> 48, ``"true"`` -> True), else ``text``."""
     try:
-        return key, json.loads(value)
+        return json.loads(text)
     except json.JSONDecodeError:
-        return key, value
+        return text

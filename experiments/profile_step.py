@@ -37,6 +37,7 @@ import time
 
 import jax
 
+from experiments.overrides import parse_value
 from ppi_jax import policy as policy_lib
 from ppi_jax import presets
 
@@ -203,10 +204,7 @@ def apply_overrides(cfg, overrides: list[str]) -> None:
         if not sep or not hasattr(node, "keys") or leaf not in node:
             valid = sorted(node) if hasattr(node, "keys") else sorted(cfg)
             raise SystemExit(f"--set {item!r}: expected KEY=VALUE with KEY one of {valid}")
-        try:
-            node[leaf] = json.loads(value)
-        except json.JSONDecodeError:
-            node[leaf] = value
+        node[leaf] = parse_value(value)
 
 
 def add_override_flag(parser: argparse.ArgumentParser) -> None:
@@ -222,10 +220,9 @@ def add_override_flag(parser: argparse.ArgumentParser) -> None:
 
 def build_env(task: str, batch: int, part: str):
     """(jitted fn, args, label) of an ``env:TASK:BATCH:PART`` entry (module docstring)."""
-    from mujoco import mjx
-
     from envs_mjx import registry
     from envs_mjx.rollout import episode_keys
+    from experiments.bench_env import physics_scan
 
     if part not in ENV_PARTS:
         raise SystemExit(f"env entry: PART must be one of {ENV_PARTS}, got {part!r}")
@@ -234,12 +231,7 @@ def build_env(task: str, batch: int, part: str):
         jax.jit(jax.vmap(env.reset))(episode_keys(jax.random.key(0), batch))
     )
     if part == "physics":
-        step = jax.vmap(mjx.step, in_axes=(None, 0))
-
-        def physics(data):
-            body = lambda d, _: (step(env.mjx_model, d), None)  # noqa: E731
-            return jax.lax.scan(body, data, length=env.substeps)[0]
-
+        physics = physics_scan(env.mjx_model, env.substeps)
         return jax.jit(physics), (states.data,), f"env_{task}_b{batch}_physics{env.substeps}"
     hold = states.obs["proprio"]  # (B, 2, 8): target = where the hands are
     return jax.jit(jax.vmap(env.step)), (states, hold), f"env_{task}_b{batch}_control"

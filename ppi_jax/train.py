@@ -257,7 +257,7 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
     """
     schedule = learning_rate_schedule(t)
     power, max_decay = float(t.ema_power), float(t.ema_max)
-    proprio_noise = float(t.get("proprio_noise", 0.0))
+    proprio_noise = float(t.proprio_noise)
 
     def step(state: TrainState, batch: dict):
         key = jax.random.fold_in(train_key, state.step)

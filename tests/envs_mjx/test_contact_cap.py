@@ -2,7 +2,7 @@
 
 A cap at or above the number of contacts a scene actually has must not change the physics
 (the dropped slots are separated pairs, which exert no force), while it shrinks the
-constraint problem; a cap below it must drop real contacts.
+constraint problem (fewer contact slots).
 """
 
 import jax
