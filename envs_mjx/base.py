@@ -128,7 +128,11 @@ def common_config() -> ml_collections.ConfigDict:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Env:
-    """A bimanual env: static description plus pure reset / step / expert_plan functions."""
+    """A bimanual env: static description plus pure reset / step / expert_plan functions.
+
+    ``observe(data, key) -> obs`` is the observation ``step`` ends with (cameras, point
+    cloud, proprio) on its own, for benchmarks and tools; None for envs without cameras.
+    """
 
     name: str
     config: ml_collections.ConfigDict
@@ -146,6 +150,7 @@ class Env:
     reset: Callable[[jax.Array], State]
     step: Callable[[State, jax.Array], State]
     expert_plan: Callable[[State], jax.Array]
+    observe: Callable[[mjx.Data, jax.Array], dict] | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -634,6 +639,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         reset=reset,
         step=step,
         expert_plan=expert_plan,
+        observe=observe,
     )
 
 
@@ -648,12 +654,14 @@ def pad_plan(plan: jax.Array, length: int) -> jax.Array:
 
 
 def vmap_env(env: Env) -> Env:
-    """The same env with batched ``reset(keys: (B, 2))`` and ``step(states, actions (B, 2, 8))``."""
+    """The same env with batched ``reset(keys: (B, 2))``, ``step(states, actions (B, 2, 8))``
+    and ``observe(datas, keys (B, 2))``."""
     return dataclasses.replace(
         env,
         reset=jax.vmap(env.reset),
         step=jax.vmap(env.step),
         expert_plan=jax.vmap(env.expert_plan),
+        observe=None if env.observe is None else jax.vmap(env.observe),
     )
 
 

@@ -3,7 +3,8 @@
 A camera is a pinhole model described by a `CameraSpec` (position, look-at point, up vector,
 vertical field of view, resolution). `camera_rays` turns it into one world-frame ray per
 pixel (numpy, computed once at trace time); `render_rays` casts those rays into an
-`mjx.Data` with one `mjx.ray` call per ray and shades each hit from the hit geom alone;
+`mjx.Data` (with `envs_mjx.raycast`, which returns what one `mjx.ray` per ray returns, 3-8x
+faster; models with meshes use `mjx.ray` itself) and shades each hit from the hit geom alone;
 `point_cloud` keeps the hits inside a crop box and samples a fixed number of them.
 
 Everything on the traced side is jittable and `vmap`-able over `mjx.Data` (batched envs).
@@ -32,6 +33,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+
+from envs_mjx import raycast
 
 # Surface-normal rules this module knows; other geom types (mesh) get the normal that faces
 # the camera head-on, which keeps shading finite without per-triangle work.
@@ -240,7 +243,8 @@ def render_rays(
     brightness: float | jax.Array = 1.0,
     ray_chunk: int | None = 2304,
 ) -> dict[str, jax.Array]:
-    """Casts rays into the scene and shades the hits (one `mjx.ray` per ray).
+    """Casts rays into the scene and shades the hits (`raycast.cast_rays`, or one `mjx.ray`
+    per ray for models with meshes).
 
     The model needs at least one material (an `mjx.ray` requirement, see the module docstring).
     `d` must have its geom poses computed (`mjx.forward` or `mjx.kinematics`).
@@ -255,10 +259,10 @@ def render_rays(
       geomgroup: optional per-group visibility flags as in `mjx.ray` (static), None = all.
       brightness: scalar multiplier on the shaded colour (traced ok, e.g. per-env flicker).
       ray_chunk: most rays cast at once (static); larger ray sets run as a `lax.map` over
-        equal chunks. `mjx.ray` materialises (rays x geoms) intermediates, so under a wide
-        vmap this bounds memory: at batch 4096, 4 x 48x48 rays and 28 geoms on an H200,
-        peak memory fell from 36 GiB (unchunked) to 9 GiB and time did not rise. None casts
-        all rays in one pass.
+        equal chunks, which bounds memory under a wide vmap (with one `mjx.ray` per ray
+        at batch 4096, 4 x 48x48 rays and 28 geoms on an H200, peak memory fell from 36 GiB
+        unchunked to 9 GiB and time did not rise; with `raycast` on a 2-core CPU, chunks of
+        2304 rays are about as fast as one pass). None casts all rays in one pass.
 
     Returns:
       dict with
@@ -315,10 +319,14 @@ def _cast_and_shade(
 ) -> dict[str, jax.Array]:
     """render_rays for one chunk of rays. origins, dirs: (P, 3); light: (3,) unit."""
 
-    def cast(origin, direction):
-        return mjx.ray(m, d, origin, direction, geomgroup=group)
+    if raycast.supports(m):
+        depth, geom_id = raycast.cast_rays(m, d, origins, dirs, geomgroup=group)
+    else:  # meshes: one mjx.ray per ray
 
-    depth, geom_id = jax.vmap(cast)(origins, dirs)
+        def cast(origin, direction):
+            return mjx.ray(m, d, origin, direction, geomgroup=group)
+
+        depth, geom_id = jax.vmap(cast)(origins, dirs)
     geom_id = geom_id.astype(jnp.int32)
     hit = geom_id >= 0
     safe_id = jnp.maximum(geom_id, 0)

@@ -11,8 +11,11 @@ Per batch size B it measures, each compiled once and then timed as the median of
   physics steps/s = B * steps / time;
 * control: ``jit(lax.scan(vmap(env.step)))`` over ``--control_steps`` control steps
   holding the current hand poses, each step = ``env.substeps`` physics steps plus
-  the ray-cast point-cloud observation -> control steps/s (= observations/s)
-  and the physics steps/s that includes;
+  the ray-cast point-cloud observation -> control steps/s and the physics steps/s
+  that includes;
+* observe: ``jit(vmap(env.observe))`` alone, the observation a control step ends with
+  (ray-cast cameras, point cloud, proprio) on the reset states -> observations/s
+  = B / time;
 * C MuJoCo (``mujoco.rollout``, ``--c_threads`` threads) stepping the same model
   from the same states with the same controls, in the same run; the ratio
   C / MJX says how many times faster C MuJoCo is (below 1: MJX is faster).
@@ -120,8 +123,21 @@ def bench_control(env, states, steps: int, repeats: int) -> dict:
         "seconds": seconds,
         "steps": steps,
         "control_steps_per_s": control_per_s,
-        "observations_per_s": control_per_s,
         "physics_steps_per_s": control_per_s * env.substeps,
+    }
+
+
+def bench_observe(env, states, repeats: int) -> dict:
+    """The observation alone: ``vmap(env.observe)`` (cameras + point cloud) of a batch."""
+    keys = jax.random.split(states.info["key"][0], states.data.qpos.shape[0])
+    observe = jax.vmap(env.observe)
+    compiled, compile_s = compile_timed(observe, states.data, keys)
+    jax.block_until_ready(compiled(states.data, keys))  # warm-up
+    seconds = timed_median(lambda: compiled(states.data, keys), repeats)
+    return {
+        "compile_s": compile_s,
+        "seconds": seconds,
+        "observations_per_s": int(keys.shape[0]) / seconds,
     }
 
 
@@ -191,6 +207,7 @@ def run_benchmark(args: argparse.Namespace) -> dict:
         row = {"batch": batch}
         row["physics"] = bench_physics(env, states.data, args.physics_steps, args.repeats)
         row["control"] = bench_control(env, states, args.control_steps, args.repeats)
+        row["observe"] = bench_observe(env, states, args.repeats)
         if run_c:
             row["c_mujoco"] = bench_c_mujoco(
                 env, states.data, args.physics_steps, args.repeats, args.c_threads
@@ -232,6 +249,7 @@ COLUMNS = (
     ("C/mjx", "{:>7}"),
     ("ctrl+obs/s", "{:>11,.1f}"),
     ("phys/s in ctrl", "{:>14,.0f}"),
+    ("obs alone/s", "{:>11,.1f}"),
     ("compile phys s", "{:>14.1f}"),
     ("compile ctrl s", "{:>14.1f}"),
 )
@@ -247,6 +265,7 @@ def print_row(row: dict, header: bool) -> None:
         f"{row['c_over_mjx']:.2f}" if c else "-",
         row["control"]["control_steps_per_s"],
         row["control"]["physics_steps_per_s"],
+        row["observe"]["observations_per_s"],
         row["physics"]["compile_s"],
         row["control"]["compile_s"],
     )

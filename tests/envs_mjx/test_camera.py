@@ -245,7 +245,9 @@ def test_render_camera_reshapes_render_rays(scene, rendered):
     for name, image in images.items():
         assert image.shape[:2] == (TOP.height, TOP.width)
         flat = out[name][start : start + TOP.height * TOP.width]
-        np.testing.assert_allclose(np.asarray(image).reshape(flat.shape), flat, atol=1e-6)
+        # Same rays in other chunks compile to other fusions: float32 rounding (depth ~2e-6 m,
+        # normals of curved surfaces ~2e-5).
+        np.testing.assert_allclose(np.asarray(image).reshape(flat.shape), flat, atol=1e-4)
 
 
 CROP_LO = (-0.35, -0.35, -0.01)
