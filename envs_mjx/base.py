@@ -112,6 +112,8 @@ def common_config() -> ml_collections.ConfigDict:
     c.num_points = 2048
     c.camera_width = 48
     c.camera_height = 48
+    # Ray caster of the cameras: "raycast" (envs_mjx.raycast) or "mjx" (one mjx.ray per ray).
+    c.ray_caster = "raycast"
     c.crop_lo = scene.CROP_LO
     c.crop_hi = scene.CROP_HI
     # Grasp welds: "pinch" needs the object touching both fingers of the closed hand,
@@ -403,6 +405,8 @@ def _check_config(config: ml_collections.ConfigDict) -> int:
             "control_dt must be a positive integer multiple of physics_dt, got "
             f"control_dt={config.control_dt}, physics_dt={config.physics_dt}"
         )
+    if config.ray_caster not in ("raycast", "mjx"):
+        raise ValueError(f"ray_caster must be 'raycast' or 'mjx', got {config.ray_caster!r}")
     if config.grasp_mode not in ("pinch", "contact"):
         raise ValueError(f"grasp_mode must be 'pinch' or 'contact', got {config.grasp_mode!r}")
     if not 1 <= config.num_points <= 16384:
@@ -473,6 +477,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
             crop_lo=crop_lo,
             crop_hi=crop_hi,
             geom_segment=si.geom_segment,
+            caster=config.ray_caster,
             **light,
         )
         return {

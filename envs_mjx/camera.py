@@ -242,6 +242,7 @@ def render_rays(
     geomgroup: Sequence[int] | None = None,
     brightness: float | jax.Array = 1.0,
     ray_chunk: int | None = 2304,
+    caster: str = "raycast",
 ) -> dict[str, jax.Array]:
     """Casts rays into the scene and shades the hits (`raycast.cast_rays`, or one `mjx.ray`
     per ray for models with meshes).
@@ -263,6 +264,8 @@ def render_rays(
         at batch 4096, 4 x 48x48 rays and 28 geoms on an H200, peak memory fell from 36 GiB
         unchunked to 9 GiB and time did not rise; with `raycast` on a 2-core CPU, chunks of
         2304 rays are about as fast as one pass). None casts all rays in one pass.
+      caster: "raycast" (`envs_mjx.raycast`; models with meshes fall back to `mjx.ray`) or
+        "mjx" (one `mjx.ray` per ray), static. Both return the same hits up to rounding.
 
     Returns:
       dict with
@@ -281,11 +284,13 @@ def render_rays(
             "render_rays: the model has no materials, which mjx.ray cannot handle; "
             "add one, e.g. <asset><material name='dummy'/></asset>"
         )
+    if caster not in ("raycast", "mjx"):
+        raise ValueError(f"caster must be 'raycast' or 'mjx', got {caster!r}")
     group = () if geomgroup is None else tuple(int(g) for g in geomgroup)
     light = _normalize(jnp.asarray(light_dir, jnp.float32))
 
     def cast(o, v):
-        return _cast_and_shade(m, d, o, v, group, light, ambient, brightness)
+        return _cast_and_shade(m, d, o, v, group, light, ambient, brightness, caster)
 
     if ray_chunk is not None and (
         isinstance(ray_chunk, bool) or not isinstance(ray_chunk, (int, np.integer)) or ray_chunk < 1
@@ -316,10 +321,11 @@ def _cast_and_shade(
     light: jax.Array,
     ambient: float,
     brightness: float | jax.Array,
+    caster: str,
 ) -> dict[str, jax.Array]:
     """render_rays for one chunk of rays. origins, dirs: (P, 3); light: (3,) unit."""
 
-    if raycast.supports(m):
+    if caster == "raycast" and raycast.supports(m):
         depth, geom_id = raycast.cast_rays(m, d, origins, dirs, geomgroup=group)
     else:  # meshes: one mjx.ray per ray
 
@@ -441,7 +447,7 @@ def point_cloud(
       crop_lo, crop_hi: (3,) corners of the world-frame crop box.
       geom_segment: (ngeom,) int32 entity id of each geom.
       **render_kw: passed to `render_rays` (light_dir, ambient, geomgroup, brightness,
-        ray_chunk).
+        ray_chunk, caster).
 
     Returns:
       dict with points (N, 3), colors (N, 3), segment (N,) int32 and num_valid () int32;

@@ -167,3 +167,22 @@ def test_meshes_fall_back_to_mjx_ray():
     out = camera.render_rays(m, d, origins, dirs)  # the mjx.ray path
     np.testing.assert_array_equal(np.asarray(out["geom_id"]), [0, 1])
     np.testing.assert_allclose(np.asarray(out["depth"]), [0.5 - 0.06, 0.45], atol=1e-5)
+
+
+def test_render_rays_casters_agree(scene):
+    _, _, m, d = scene
+    origins, dirs = _rays(seed=3)
+    render = jax.jit(
+        lambda d, caster: camera.render_rays(m, d, origins, dirs, caster=caster),
+        static_argnames="caster",
+    )
+    fast, ref = render(d, caster="raycast"), render(d, caster="mjx")
+    _assert_same_hits(
+        np.asarray(fast["depth"]), np.asarray(fast["geom_id"]), ref["depth"], ref["geom_id"]
+    )
+    same = np.asarray(fast["geom_id"] == ref["geom_id"])
+    np.testing.assert_allclose(
+        np.asarray(fast["rgb"])[same], np.asarray(ref["rgb"])[same], atol=1e-4
+    )
+    with pytest.raises(ValueError, match="caster"):
+        camera.render_rays(m, d, origins, dirs, caster="optix")

@@ -53,6 +53,8 @@ def test_bad_config_values_are_errors():
         registry.load("lift_ball", control_dt=0.0123)
     with pytest.raises(ValueError, match="grasp_mode"):
         registry.load("lift_ball", grasp_mode="glue")
+    with pytest.raises(ValueError, match="ray_caster"):
+        registry.load("lift_ball", ray_caster="optix")
 
 
 def test_overrides_apply_and_defaults_stay_untouched():
