@@ -205,10 +205,13 @@ def run_benchmark(args: argparse.Namespace) -> dict:
     for batch in args.batches:
         states = reset_states(env, batch, args.seed)
         row = {"batch": batch}
-        row["physics"] = bench_physics(env, states.data, args.physics_steps, args.repeats)
-        row["control"] = bench_control(env, states, args.control_steps, args.repeats)
-        row["observe"] = bench_observe(env, states, args.repeats)
-        if run_c:
+        if "physics" in args.parts:
+            row["physics"] = bench_physics(env, states.data, args.physics_steps, args.repeats)
+        if "control" in args.parts:
+            row["control"] = bench_control(env, states, args.control_steps, args.repeats)
+        if "observe" in args.parts:
+            row["observe"] = bench_observe(env, states, args.repeats)
+        if run_c and "physics" in row:
             row["c_mujoco"] = bench_c_mujoco(
                 env, states.data, args.physics_steps, args.repeats, args.c_threads
             )
@@ -221,7 +224,8 @@ def run_benchmark(args: argparse.Namespace) -> dict:
             row["c_mjx_max_qpos_diff"] = float(
                 np.max(np.abs(c_qpos - row["physics"]["final_qpos"]))
             )
-        row["physics"].pop("final_qpos")
+        if "physics" in row:
+            row["physics"].pop("final_qpos")
         rows.append(row)
         print_row(row, header=len(rows) == 1)
     return {
@@ -252,22 +256,26 @@ COLUMNS = (
     ("obs alone/s", "{:>11,.1f}"),
     ("compile phys s", "{:>14.1f}"),
     ("compile ctrl s", "{:>14.1f}"),
+    ("compile obs s", "{:>13.1f}"),
 )
 
 
 def print_row(row: dict, header: bool) -> None:
     """One line of the results table (the header before the first)."""
     c = row.get("c_mujoco")
+    nan = {}
+    physics, control = row.get("physics", nan), row.get("control", nan)
     values = (
         row["batch"],
-        row["physics"]["physics_steps_per_s"],
+        physics.get("physics_steps_per_s", float("nan")),
         f"{c['physics_steps_per_s']:,.0f}" if c else "-",
         f"{row['c_over_mjx']:.2f}" if c else "-",
-        row["control"]["control_steps_per_s"],
-        row["control"]["physics_steps_per_s"],
-        row["observe"]["observations_per_s"],
-        row["physics"]["compile_s"],
-        row["control"]["compile_s"],
+        control.get("control_steps_per_s", float("nan")),
+        control.get("physics_steps_per_s", float("nan")),
+        row.get("observe", nan).get("observations_per_s", float("nan")),
+        physics.get("compile_s", float("nan")),
+        control.get("compile_s", float("nan")),
+        row.get("observe", nan).get("compile_s", float("nan")),
     )
     if header:
         print(
@@ -279,6 +287,19 @@ def print_row(row: dict, header: bool) -> None:
     print(
         " | ".join(fmt.format(v) for (_, fmt), v in zip(COLUMNS, values, strict=True)), flush=True
     )
+
+
+PARTS = ("physics", "control", "observe")
+
+
+def parse_parts(text: str) -> tuple[str, ...]:
+    parts = tuple(p.strip() for p in text.split(",") if p.strip())
+    unknown = sorted(set(parts) - set(PARTS))
+    if not parts or unknown:
+        raise argparse.ArgumentTypeError(
+            f"--parts takes a subset of {','.join(PARTS)}, got {text!r}"
+        )
+    return parts
 
 
 def parse_batches(text: str) -> list[int]:
@@ -307,6 +328,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="env config override, e.g. --set max_contact_points=48 "
                         "(repeatable; values parsed as JSON where they parse)")  # fmt: skip
     parser.add_argument("--c_threads", type=int, default=2, help="0 skips C MuJoCo")
+    parser.add_argument(
+        "--parts", type=parse_parts, default=PARTS,
+        help=f"comma-separated subset of {','.join(PARTS)} to time (C MuJoCo needs physics)",
+    )  # fmt: skip
     parser.add_argument("--c_on_accelerator", action="store_true",
                         help="also run the C MuJoCo baseline when JAX is on a GPU")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
