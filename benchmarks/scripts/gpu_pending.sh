@@ -27,3 +27,11 @@ timeout 200 $train --set sa_gather_grad=native --out $OUT/train_native.json 2>&1
 # 4. issue 2: the rest of the H100 inference table (batch 64, DDPM 1000, cpu preset).
 timeout 200 python3 -m experiments.bench_inference --cases all --dtype bfloat16 --repeats 5 \
   --out $OUT/infer_all.json 2>&1 | grep -v warp | tee $OUT/infer_all.txt | tail -12
+# 5. issue 2: simple DDIM 5 at batch 1 is launch-bound (GPU busy 2.9 of 6.3 ms in session 5):
+#    CUDA graphs over the sampler's while loop too (XLA command buffers with WHILE/CONDITIONAL).
+cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+for flags in "" "$cmdbuf" "$cmdbuf --xla_gpu_graph_min_graph_size=1"; do
+  XLA_FLAGS="$flags" timeout 100 python3 -m experiments.bench_inference --cases simple_ddim5,paper_ddim20 \
+    --batches 1 --dtype bfloat16 --repeats 10 --out $OUT/infer_cmdbuf.json 2>&1 | grep -v warp \
+    | tail -3 | sed "s|^|[$flags] |" | tee -a $OUT/infer_cmdbuf.txt
+done
