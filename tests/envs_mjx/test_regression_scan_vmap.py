@@ -10,13 +10,20 @@ steps per call, compiled once, executed repeatedly):
 * jax 0.10.0: hung in call 13 at batch 256;
 * jax 0.10.1: 150 calls fine at batch 64; hung in call 16 at batch 128, and
   within 4-16 calls at batch 256 (also with --xla_cpu_use_xnnpack=false,
-  --xla_cpu_multi_thread_eigen=false or synchronous dispatch);
+  --xla_cpu_multi_thread_eigen=false or synchronous dispatch); in session 8
+  the first call at batch 256 hung in every try (also with YNNPACK fusions
+  off or any --xla_cpu_small_while_loop_byte_threshold);
+* jax 0.10.1 with --xla_cpu_enable_concurrency_optimized_scheduler=false:
+  no hang (10 + 10 + 10 + 40 calls at batch 256, 15 at batch 1024), and none
+  pinned to one core (taskset) either;
 * jax 0.10.2: 150 calls fine at batch 64; hung in the first call at 128 and 256.
 
-pyproject excludes 0.10.2 (reported hanging at batch >= 64 elsewhere). The
-default test runs batch 64; the slow one (batch 256) is the one that catches
-the 0.10.x deadlock here. Each runs in a subprocess with a time limit, so a
-hang fails the test instead of freezing the session.
+``envs_mjx`` sets that flag when imported (``envs_mjx.xla_workarounds``), so the
+script below imports it first, like every entry point, and runs without the
+flag in its environment: the test checks the workaround as shipped. pyproject
+still excludes 0.10.2 (reported hanging at batch >= 64 elsewhere). Each case
+runs in a subprocess with a time limit, so a hang fails the test instead of
+freezing the session.
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ import textwrap
 import jax
 import pytest
 
+from envs_mjx import xla_workarounds
+
 TIME_LIMIT_S = 240
 NUM_STEPS = 10
 
@@ -39,6 +48,7 @@ SCRIPT = textwrap.dedent(
     f"""
     import sys
 
+    import envs_mjx  # noqa: F401  (applies the XLA workaround before JAX starts)
     import jax
     import jax.numpy as jnp
     import mujoco
@@ -89,10 +99,15 @@ def test_installed_jax_is_not_the_excluded_release():
 
 @pytest.mark.parametrize(
     "batch,calls",
-    [(64, 20), pytest.param(256, 40, marks=pytest.mark.slow)],
+    [(256, 10), pytest.param(1024, 20, marks=pytest.mark.slow)],
 )
 def test_jit_scan_vmap_mjx_step_finishes(batch, calls):
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
+    # Without the flag in the environment, so it is envs_mjx's import that sets it.
+    flags = env.pop("XLA_FLAGS", "").replace(xla_workarounds.FLAG, "").strip()
+    if flags:
+        env["XLA_FLAGS"] = flags
+    env.pop(xla_workarounds.OPT_OUT, None)
     command = [sys.executable, "-c", SCRIPT, str(batch), str(calls)]
     try:
         done = subprocess.run(
@@ -104,8 +119,33 @@ def test_jit_scan_vmap_mjx_step_finishes(batch, calls):
         raise AssertionError(
             f"jit(scan(vmap(mjx.step))) at batch {batch} hung after {finished_calls} of "
             f"{calls} calls ({TIME_LIMIT_S} s limit, jax {jax.__version__}); see this "
-            "module's docstring: jax 0.10.x deadlocks here, 0.9.2 does not"
+            "module's docstring: jax 0.10.x deadlocks here without envs_mjx.xla_workarounds"
         ) from error
     assert done.returncode == 0, done.stderr[-3000:]
     assert "FINISHED" in done.stdout, done.stdout[-3000:]
     assert done.stdout.count("call ") == calls
+
+
+def test_workaround_flag_rules():
+    env = {}
+    assert xla_workarounds.apply(env, jax_version="0.10.1")
+    assert env["XLA_FLAGS"] == xla_workarounds.FLAG
+    assert not xla_workarounds.apply(env, jax_version="0.10.1")  # once only
+    assert env["XLA_FLAGS"].count(xla_workarounds.FLAG_NAME) == 1
+    env = {"XLA_FLAGS": "--xla_cpu_use_xnnpack=false"}
+    assert xla_workarounds.apply(env, jax_version="0.10.2")
+    assert env["XLA_FLAGS"] == f"--xla_cpu_use_xnnpack=false {xla_workarounds.FLAG}"
+    # The user's own value of the flag wins; other versions and the opt-out are left alone.
+    env = {"XLA_FLAGS": f"--{xla_workarounds.FLAG_NAME}=true"}
+    assert not xla_workarounds.apply(env, jax_version="0.10.1")
+    assert env["XLA_FLAGS"] == f"--{xla_workarounds.FLAG_NAME}=true"
+    for version in ("0.9.2", "0.11.2", "1.0.0"):
+        env = {}
+        assert not xla_workarounds.apply(env, jax_version=version) and env == {}
+    env = {xla_workarounds.OPT_OUT: "1"}
+    assert not xla_workarounds.apply(env, jax_version="0.10.1") and "XLA_FLAGS" not in env
+
+
+def test_envs_mjx_import_sets_the_flag_in_this_process():
+    if xla_workarounds.needed(jax.__version__):
+        assert xla_workarounds.FLAG in os.environ.get("XLA_FLAGS", "")
