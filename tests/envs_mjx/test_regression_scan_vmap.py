@@ -126,7 +126,9 @@ def test_jit_scan_vmap_mjx_step_finishes(batch, calls):
     assert done.stdout.count("call ") == calls
 
 
-def test_workaround_flag_rules():
+def test_workaround_flag_rules(monkeypatch):
+    # As before any JAX computation (other tests in this process have started the backends).
+    monkeypatch.setattr(xla_workarounds, "_backends_running", lambda: False)
     env = {}
     assert xla_workarounds.apply(env, jax_version="0.10.1")
     assert env["XLA_FLAGS"] == xla_workarounds.FLAG
@@ -149,3 +151,11 @@ def test_workaround_flag_rules():
 def test_envs_mjx_import_sets_the_flag_in_this_process():
     if xla_workarounds.needed(jax.__version__):
         assert xla_workarounds.FLAG in os.environ.get("XLA_FLAGS", "")
+
+
+def test_workaround_warns_once_jax_has_started(monkeypatch):
+    monkeypatch.setattr(xla_workarounds, "_backends_running", lambda: True)
+    env = {}
+    with pytest.warns(UserWarning, match="import envs_mjx before"):
+        assert not xla_workarounds.apply(env, jax_version="0.10.1")
+    assert env == {}
