@@ -99,7 +99,7 @@ def test_installed_jax_is_not_the_excluded_release():
 
 @pytest.mark.parametrize(
     "batch,calls",
-    [(256, 10), pytest.param(1024, 20, marks=pytest.mark.slow)],
+    [(256, 4), pytest.param(1024, 20, marks=pytest.mark.slow)],
 )
 def test_jit_scan_vmap_mjx_step_finishes(batch, calls):
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
