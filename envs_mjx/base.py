@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs_mjx import camera, robot, scene, variants
+from envs_mjx import camera, raycast, robot, scene, variants
 
 # Contacts closer than this count as touching (m); MJX keeps every candidate pair with its
 # signed distance, so "in contact" is a threshold on that distance.
@@ -405,8 +405,8 @@ def _check_config(config: ml_collections.ConfigDict) -> int:
             "control_dt must be a positive integer multiple of physics_dt, got "
             f"control_dt={config.control_dt}, physics_dt={config.physics_dt}"
         )
-    if config.ray_caster not in ("raycast", "mjx"):
-        raise ValueError(f"ray_caster must be 'raycast' or 'mjx', got {config.ray_caster!r}")
+    if config.ray_caster not in raycast.CASTERS:
+        raise ValueError(f"ray_caster must be one of {raycast.CASTERS}, got {config.ray_caster!r}")
     if config.grasp_mode not in ("pinch", "contact"):
         raise ValueError(f"grasp_mode must be 'pinch' or 'contact', got {config.grasp_mode!r}")
     if not 1 <= config.num_points <= 16384:

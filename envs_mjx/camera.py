@@ -30,7 +30,6 @@ from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from mujoco import mjx
 
@@ -38,11 +37,8 @@ from envs_mjx import raycast
 
 # Surface-normal rules this module knows; other geom types (mesh) get the normal that faces
 # the camera head-on, which keeps shading finite without per-triangle work.
-_PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
-_SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
-_CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
-_ELLIPSOID = int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)
-_BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+_PLANE, _SPHERE, _CAPSULE = raycast.PLANE, raycast.SPHERE, raycast.CAPSULE
+_ELLIPSOID, _BOX = raycast.ELLIPSOID, raycast.BOX
 
 _EPS = 1e-9
 
@@ -284,8 +280,8 @@ def render_rays(
             "render_rays: the model has no materials, which mjx.ray cannot handle; "
             "add one, e.g. <asset><material name='dummy'/></asset>"
         )
-    if caster not in ("raycast", "mjx"):
-        raise ValueError(f"caster must be 'raycast' or 'mjx', got {caster!r}")
+    if caster not in raycast.CASTERS:
+        raise ValueError(f"caster must be one of {raycast.CASTERS}, got {caster!r}")
     group = () if geomgroup is None else tuple(int(g) for g in geomgroup)
     light = _normalize(jnp.asarray(light_dir, jnp.float32))
 

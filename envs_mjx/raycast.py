@@ -10,8 +10,7 @@ batch it, and its box test gathers face indices, which batched becomes gathers o
 (rays x geoms) arrays. Here each geom type is one elementwise expression over a (P, G)
 grid of rays x geoms (the box by the slab method, spheres and capsule caps by one
 quadratic each) followed by a min over geoms, which XLA fuses into a few loops on CPU
-and a few reduction kernels on GPU. Rays that share an origin (a camera's pixels) share
-its transform into each geom's frame.
+and a few reduction kernels on GPU.
 
 Shapes: P rays, G geoms of a type. Everything is jittable and `vmap`-able over `mjx.Data`.
 Meshes are not handled (`supports(m)` says whether a model can use this caster).
@@ -27,18 +26,20 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-_PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
-_SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
-_CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
-_ELLIPSOID = int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)
-_BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
-_CYLINDER = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
+SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+ELLIPSOID = int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)
+BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+CYLINDER = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
 # Types this caster intersects, in mjx.ray's order (ties between geoms at exactly the same
 # distance go to the first, as there).
-HANDLED = (_PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _BOX)
+HANDLED = (PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX)
 # Types mjx.ray ignores too (never seen by either caster).
-IGNORED = (_CYLINDER, int(mujoco.mjtGeom.mjGEOM_HFIELD), int(mujoco.mjtGeom.mjGEOM_SDF))
+IGNORED = (CYLINDER, int(mujoco.mjtGeom.mjGEOM_HFIELD), int(mujoco.mjtGeom.mjGEOM_SDF))
 _MINVAL = float(mujoco.mjMINVAL)
+# Values of the cameras' (and envs' ``ray_caster``) caster option.
+CASTERS = ("raycast", "mjx")
 
 
 def supports(m: mjx.Model | mujoco.MjModel) -> bool:
@@ -52,7 +53,7 @@ def _safe_div(num: jax.Array, den: jax.Array) -> jax.Array:
     return num / (den + _MINVAL * (den == 0))
 
 
-def _nearest_root(
+def _roots(
     a: jax.Array, b: jax.Array, c: jax.Array, inv_a: jax.Array | None = None
 ) -> tuple[jax.Array, jax.Array]:
     """Both roots of a x^2 + 2 b x + c = 0 with negative or missing ones set to inf.
@@ -88,7 +89,7 @@ def _plane(size: jax.Array, p: tuple, v: tuple, vv: jax.Array, inv_vv: jax.Array
 
 def _sphere(size: jax.Array, p: tuple, v: tuple, vv: jax.Array, inv_vv: jax.Array) -> jax.Array:
     r = size[:, 0]
-    return _first(*_nearest_root(vv, _dot(v, p), _dot(p, p) - r * r, inv_vv))
+    return _first(*_roots(vv, _dot(v, p), _dot(p, p) - r * r, inv_vv))
 
 
 def _capsule(size: jax.Array, p: tuple, v: tuple, vv: jax.Array, inv_vv: jax.Array) -> jax.Array:
@@ -97,12 +98,12 @@ def _capsule(size: jax.Array, p: tuple, v: tuple, vv: jax.Array, inv_vv: jax.Arr
     a = v[0] * v[0] + v[1] * v[1]
     b = v[0] * p[0] + v[1] * p[1]
     c = p[0] * p[0] + p[1] * p[1] - r * r
-    x = _first(*_nearest_root(a, b, c))
+    x = _first(*_roots(a, b, c))
     x = jnp.where(jnp.abs(p[2] + x * v[2]) <= h, x, jnp.inf)
     for side in (1.0, -1.0):
         dz = p[2] - side * h
         dif = (p[0], p[1], dz)
-        x0, x1 = _nearest_root(vv, _dot(v, dif), _dot(dif, dif) - r * r, inv_vv)
+        x0, x1 = _roots(vv, _dot(v, dif), _dot(dif, dif) - r * r, inv_vv)
         for root in (x0, x1):
             beyond = side * (p[2] + root * v[2]) >= h
             x = jnp.where(beyond & (root < x), root, x)
@@ -114,7 +115,7 @@ def _ellipsoid(size: jax.Array, p: tuple, v: tuple, vv: jax.Array, inv_vv: jax.A
     a = sum(s[i] * v[i] * v[i] for i in range(3))
     b = sum(s[i] * v[i] * p[i] for i in range(3))
     c = sum(s[i] * p[i] * p[i] for i in range(3)) - 1.0
-    return _first(*_nearest_root(a, b, c))
+    return _first(*_roots(a, b, c))
 
 
 def _box(size: jax.Array, p: tuple, v: tuple, vv: jax.Array, inv_vv: jax.Array) -> jax.Array:
@@ -132,7 +133,7 @@ def _box(size: jax.Array, p: tuple, v: tuple, vv: jax.Array, inv_vv: jax.Array) 
 
 # Each test: (size (G, 3), p, v: 3 arrays (P, G) ray origin and direction in the geom frames,
 # vv, inv_vv: (P, 1) |v|^2 and its inverse) -> (P, G) distance, inf on a miss.
-_TESTS = {_PLANE: _plane, _SPHERE: _sphere, _CAPSULE: _capsule, _ELLIPSOID: _ellipsoid, _BOX: _box}
+_TESTS = {PLANE: _plane, SPHERE: _sphere, CAPSULE: _capsule, ELLIPSOID: _ellipsoid, BOX: _box}
 
 
 def visible_geoms(m: mjx.Model | mujoco.MjModel, geomgroup: Sequence[int] = ()) -> np.ndarray:

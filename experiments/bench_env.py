@@ -263,19 +263,21 @@ COLUMNS = (
 def print_row(row: dict, header: bool) -> None:
     """One line of the results table (the header before the first)."""
     c = row.get("c_mujoco")
-    nan = {}
-    physics, control = row.get("physics", nan), row.get("control", nan)
+
+    def part(name: str, key: str) -> float:
+        return row.get(name, {}).get(key, float("nan"))  # nan: part not timed (--parts)
+
     values = (
         row["batch"],
-        physics.get("physics_steps_per_s", float("nan")),
+        part("physics", "physics_steps_per_s"),
         f"{c['physics_steps_per_s']:,.0f}" if c else "-",
         f"{row['c_over_mjx']:.2f}" if c else "-",
-        control.get("control_steps_per_s", float("nan")),
-        control.get("physics_steps_per_s", float("nan")),
-        row.get("observe", nan).get("observations_per_s", float("nan")),
-        physics.get("compile_s", float("nan")),
-        control.get("compile_s", float("nan")),
-        row.get("observe", nan).get("compile_s", float("nan")),
+        part("control", "control_steps_per_s"),
+        part("control", "physics_steps_per_s"),
+        part("observe", "observations_per_s"),
+        part("physics", "compile_s"),
+        part("control", "compile_s"),
+        part("observe", "compile_s"),
     )
     if header:
         print(
