@@ -37,6 +37,7 @@ import time
 
 import jax
 
+import envs_mjx  # noqa: F401  (its XLA workaround must be set before JAX starts)
 from experiments.overrides import parse_value
 from ppi_jax import policy as policy_lib
 from ppi_jax import presets
