@@ -9,6 +9,12 @@ checks that every variant gives the same indices, prints a table and writes JSON
 
     python -m experiments.bench_fps                       # CPU
     python -m experiments.bench_fps --unrolls 1,8,32 --batches 1,64 --pallas --out gpu.json
+    python -m experiments.bench_fps --unrolls 8 --pallas \
+        --pallas_configs 4:select,8:select,16:select,8:scalar,16:scalar,32:scalar   # GPU
+
+``--pallas_configs`` lists kernel settings ``WARPS:STORE`` (Triton warps per
+program; how each picked index is written, `ppi_jax.fps_pallas`); a setting that
+fails to compile is reported as such and the others still run.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import statistics
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ppi_jax import pointcloud
@@ -39,16 +46,54 @@ def time_call(fn, *args, repeats: int) -> tuple[float, float, object]:
     return compile_s, statistics.median(times), out
 
 
+def parse_pallas_configs(text: str) -> list[tuple[int, str]]:
+    """'8:select,16:scalar' -> [(8, 'select'), (16, 'scalar')]; bad entries raise SystemExit."""
+    from ppi_jax.fps_pallas import STORES
+
+    configs = []
+    for item in filter(None, text.split(",")):
+        warps, _, store = item.partition(":")
+        if not warps.isdigit() or int(warps) < 1 or store not in STORES:
+            raise SystemExit(
+                f"--pallas_configs entry {item!r}: expected WARPS:STORE, WARPS a positive int, "
+                f"STORE one of {STORES}"
+            )
+        configs.append((int(warps), store))
+    return configs
+
+
+def fps_fn(impl: str, m: int, **kw):
+    """xyz (B, N, 3) -> (B, m) FPS indices of one variant (all start at index 0)."""
+    if impl == "xla":
+        return lambda x: pointcloud.farthest_point_sample(x, m, unroll=kw["unroll"])
+    from ppi_jax.fps_pallas import farthest_point_sample_pallas
+
+    def run(x):
+        start = jnp.zeros((x.shape[0],), jnp.int32)
+        valid = jnp.ones(x.shape[:2], bool)
+        return farthest_point_sample_pallas(
+            x, m, start, valid, interpret=jax.default_backend() != "gpu", **kw
+        )
+
+    return run
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--unrolls", default="1,8,32")
     ap.add_argument("--batches", default="1")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--pallas", action="store_true", help="also time the Pallas kernel")
+    ap.add_argument(
+        "--pallas_configs",
+        default="8:select",
+        help="comma list of WARPS:STORE settings of the Pallas kernel (with --pallas)",
+    )
     ap.add_argument("--out", default="bench_fps.json")
     args = ap.parse_args(argv)
     unrolls = [int(u) for u in args.unrolls.split(",")]
     batches = [int(b) for b in args.batches.split(",")]
+    pallas_configs = parse_pallas_configs(args.pallas_configs) if args.pallas else []
     device = jax.devices()[0]
     machine = (
         f"{getattr(device, 'device_kind', device)} ({jax.default_backend()}), jax {jax.__version__}"
@@ -59,22 +104,26 @@ def main(argv=None) -> int:
     for b in batches:
         for n, m in LEVELS:
             xyz = jax.random.uniform(jax.random.PRNGKey(0), (b, n, 3))
-            reference = None
-            variants = [("xla", u) for u in unrolls] + ([("pallas", 1)] if args.pallas else [])
-            for impl, u in variants:
-                fn = jax.jit(
-                    lambda x, u=u, m=m, impl=impl: pointcloud.farthest_point_sample(
-                        x, m, unroll=u, implementation=impl
-                    )
+            reference = np.asarray(pointcloud.farthest_point_sample(xyz, m, unroll=unrolls[0]))
+            variants = [("xla", dict(unroll=u)) for u in unrolls]
+            variants += [("pallas", dict(num_warps=w, store=st)) for w, st in pallas_configs]
+            for impl, kw in variants:
+                fn = jax.jit(fps_fn(impl, m, **kw))
+                label = (
+                    f"xla unroll {kw['unroll']}"
+                    if impl == "xla"
+                    else f"pallas kernel, {kw['num_warps']} warps, {kw['store']} store"
                 )
-                compile_s, seconds, out = time_call(fn, xyz, repeats=args.repeats)
-                out = np.asarray(out)
-                if reference is None:
-                    reference = out
-                elif not np.array_equal(out, reference):
-                    raise AssertionError(f"{impl} unroll={u} changed the FPS indices")
-                label = f"xla unroll {u}" if impl == "xla" else "pallas kernel"
-                row = dict(batch=b, points=n, centroids=m, implementation=impl, unroll=u,
+                try:
+                    compile_s, seconds, out = time_call(fn, xyz, repeats=args.repeats)
+                except Exception as e:  # a kernel setting Triton rejects: report, go on
+                    print(f"{b} | {n} -> {m} | {label} | failed: {str(e).splitlines()[0][:200]}")
+                    rows.append(dict(batch=b, points=n, centroids=m, implementation=impl, **kw,
+                                     error=str(e)[:2000]))  # fmt: skip
+                    continue
+                if not np.array_equal(np.asarray(out), reference):
+                    raise AssertionError(f"{label} changed the FPS indices")
+                row = dict(batch=b, points=n, centroids=m, implementation=impl, **kw,
                            compile_s=compile_s, latency_ms=1e3 * seconds)  # fmt: skip
                 rows.append(row)
                 print(f"{b} | {n} -> {m} | {label} | {compile_s:.2f} | {1e3 * seconds:.3f}",

@@ -163,33 +163,40 @@ def source_key(meta: dict[str, str] | None) -> str:
 
 
 def summarise(events: list[dict], sources: dict, calls: int, top: int) -> dict:
-    """Per-call totals and the top source lines / ops by summed duration."""
-    by_source, by_op, by_kernel = (
-        collections.Counter(),
-        collections.Counter(),
-        collections.Counter(),
-    )
+    """Per-call totals and the top source lines / ops by summed duration, each row with
+    its kernels per call too; ``by_source_count``: the source lines launching the most
+    kernels (what a launch-bound call, batch 1 on a GPU, pays for)."""
+    keys = {"by_source": [], "by_op": [], "by_kernel": []}
     for e in events:
         op = e["args"]["hlo_op"]
-        by_source[source_key(sources.get(op))] += e.get("dur", 0)
-        by_op[op] += e.get("dur", 0)
-        by_kernel[e["name"][:90]] += e.get("dur", 0)
-    total = sum(by_source.values()) or 1.0
+        keys["by_source"].append(source_key(sources.get(op)))
+        keys["by_op"].append(op)
+        keys["by_kernel"].append(e["name"][:90])
+    total = sum(e.get("dur", 0) for e in events) or 1.0
 
-    def rows(counter):
+    def rows(names, by_count=False):
+        dur, count = collections.Counter(), collections.Counter(names)
+        for name, e in zip(names, events, strict=True):
+            dur[name] += e.get("dur", 0)
+        order = count if by_count else dur
         return [
-            {"name": k, "ms_per_call": v / 1e3 / calls, "share": v / total}
-            for k, v in counter.most_common(top)
+            {
+                "name": k,
+                "ms_per_call": dur[k] / 1e3 / calls,
+                "share": dur[k] / total,
+                "kernels_per_call": count[k] / calls,
+            }
+            for k, _ in order.most_common(top)
         ]
 
-    return {
+    out = {
         "kernels_per_call": len(events) / calls,
         "kernel_ms_per_call": total / 1e3 / calls,
         "busy_ms_per_call": busy_us(events) / 1e3 / calls,
-        "by_source": rows(by_source),
-        "by_op": rows(by_op),
-        "by_kernel": rows(by_kernel),
     }
+    out.update({name: rows(names) for name, names in keys.items()})
+    out["by_source_count"] = rows(keys["by_source"], by_count=True)
+    return out
 
 
 def apply_overrides(cfg, overrides: list[str]) -> None:
@@ -311,19 +318,22 @@ def format_summary(s: dict) -> str:
         f"{s['busy_ms_per_call']:.2f} ms, kernel sum {s['kernel_ms_per_call']:.2f} ms, "
         f"{s['kernels_per_call']:.0f} kernels/call, compile {s['compile_s']:.1f} s, "
         f"{100 * s['matched']:.0f} % of events matched to HLO",
-        "| source line primitive | ms/call | share |",
-        "|---|---|---|",
     ]
-    lines += [
-        f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % |"
-        for r in s["by_source"]
-    ]
-    for title, key in (("HLO op", "by_op"), ("kernel", "by_kernel")):
-        lines += ["", f"| {title} | ms/call | share |", "|---|---|---|"]
-        lines += [
-            f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % |"
-            for r in s[key][:15]
+
+    def table(title, rows):
+        out = ["", f"| {title} | ms/call | share | kernels/call |", "|---|---|---|---|"]
+        out += [
+            f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % "
+            f"| {r.get('kernels_per_call', float('nan')):.1f} |"
+            for r in rows
         ]
+        return out
+
+    lines += table("source line primitive", s["by_source"])[1:]
+    if "by_source_count" in s:
+        lines += table("source line primitive, by kernels launched", s["by_source_count"])
+    for title, key in (("HLO op", "by_op"), ("kernel", "by_kernel")):
+        lines += table(title, s[key][:15])
     return "\n".join(lines)
 
 

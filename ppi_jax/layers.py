@@ -349,12 +349,20 @@ class RelativeAttention(nn.Module):
         if self.is_mutable_collection("intermediates"):
             # Only for inspection (ppi_jax.attention_maps); the output below is unchanged.
             self.sow("intermediates", "attention_weights", softmax_weights(q, k, mask))
+        if num_queries is not None:
+            query = query[:, :num_queries]
+        if k.shape[1] == 1:
+            # One key (the language token): its softmax weight is exactly 1 whatever the
+            # query or the mask (a fully masked row is uniform), so every query receives v.
+            # Project that one token and broadcast instead of running attention per query:
+            # the same output and gradients (the weights' gradient is 0: a one-element
+            # softmax is constant), and q_proj/AdaLN drop out of the compiled program,
+            # which saves a dozen small GPU kernels per denoising step at batch 1.
+            return self.norm(query + self.out_proj(einops.rearrange(v, "b l h d -> b l (h d)")))
         attended = jax.nn.dot_product_attention(
             q, k, v, mask=mask, implementation=attention_kernel(self.attention_implementation, q, k)
         )
         attended = einops.rearrange(attended, "b l h d -> b l (h d)")
-        if num_queries is not None:
-            query = query[:, :num_queries]
         return self.norm(query + self.out_proj(attended))
 
     def attention_weights(

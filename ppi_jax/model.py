@@ -14,7 +14,10 @@ Token groups (B = batch, D = width):
   keypose:    noisy keyposes, 2 arms x K.                     (B, 2K, D)
   continuous: noisy continuous actions, 2 arms x H.           (B, 2H, D)
   language:   one token (MLP of a sentence embedding), seen by action
-              tokens only, without position encoding.         (B, 1, D)
+              tokens only, without position encoding; its key and value
+              are projected once in ``encode`` (``lang_kv``), and with one
+              key the cross-attention reduces to adding its projected value
+              (``RelativeAttention``: exact, gradients included). (B, 1, D)
 
 Forward pass (REFERENCE.md section 2):
   1. pointflow, keypose and continuous tokens cross-attend the cloud
@@ -302,6 +305,9 @@ class PPIDenoiser(nn.Module):
             proprio_emb=self.state_mlp(proprio.reshape(b, 16)),
             query_pos=query_points,
         )
+        if self.use_keypose or self.use_continuous:
+            # The language token's key and value, once per observation like cloud_kv.
+            ctx["lang_kv"] = self.lang_cross.project_context(ctx["lang_token"])
         if self.use_pointflow:
             ctx["query_tokens"] = self.query_mlp(query_points)
         else:
@@ -374,11 +380,11 @@ class PPIDenoiser(nn.Module):
             i += 1
         if self.use_keypose:
             kp_tok, kp_pos = parts[i], pos_parts[i]
-            kp_tok = self.lang_cross(kp_tok, ctx["lang_token"], cond=cond)
+            kp_tok = self.lang_cross(kp_tok, cond=cond, context_kv=ctx["lang_kv"])
             i += 1
         if self.use_continuous:
             ct_tok, ct_pos = parts[i], pos_parts[i]
-            ct_tok = self.lang_cross(ct_tok, ctx["lang_token"], cond=cond)
+            ct_tok = self.lang_cross(ct_tok, cond=cond, context_kv=ctx["lang_kv"])
 
         out = {}
         seq, seq_pos = ctx["scene_tokens"], ctx["scene_pos"]

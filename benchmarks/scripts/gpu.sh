@@ -21,12 +21,19 @@
 # issue 2 (batch 1 is launch-bound): CUDA graphs over the sampler's while loop too
 #   infer [2 x 60]        simple DDIM 5 without and with command buffers incl. WHILE, CONDITIONAL
 #   infer_all [3 x 110]   simple DDIM 5 and paper DDIM 20, also with min graph size 1
+#   infer_ab [4 x 90]     simple DDIM 5 and paper DDIM 20 with the code in .baseline/ (an older
+#                         commit's ppi_jax, experiments, envs_mjx: `git archive REV ppi_jax
+#                         experiments envs_mjx | tar -x -C .baseline`; carry it) and with this
+#                         tree, alternating, twice; outputs infer_ab_{base,new}{1,2}.*
+#   fps [90]              the FPS kernel alone: XLA loop vs Pallas kernel warps x store settings
+#   profile_infer [160]   where batch-1 sample spends its time (simple DDIM 5, paper DDIM 20):
+#                         kernels per call, device busy vs wall, by source line; traces kept
 set -u
 steps="${*:?name the steps to run (see the header of $0)}"
 for s in $steps; do
   case $s in
     env_default|env_nocap|env_obs_mjxray|env_ls4|env_fast|expert|profile_env) ;;
-    pointnet_ops|train|train_native|infer|infer_all) ;;
+    pointnet_ops|train|train_native|infer|infer_all|infer_ab|fps|profile_infer) ;;
     *) echo "gpu.sh: unknown step '$s' (see the header of $0)" >&2; exit 2 ;;
   esac
 done
@@ -43,7 +50,7 @@ cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
 env_run() {
   local name=$1 limit=$2
   shift 2
-  timeout "$limit" $bench "$@" --out $OUT/$name.json 2>&1 | grep -v warp | tee $OUT/$name.txt
+  timeout "$limit" $bench "$@" --out $OUT/$name.json 2>&1 | grep -v "Failed to import" | tee $OUT/$name.txt
 }
 # infer_run NAME TIMEOUT CASES FLAGS...: bench_inference once per XLA_FLAGS value.
 infer_run() {
@@ -51,7 +58,7 @@ infer_run() {
   shift 3
   for flags in "$@"; do
     XLA_FLAGS="$flags" timeout "$limit" python3 -m experiments.bench_inference --cases "$cases" \
-      --batches 1 --dtype bfloat16 --repeats 10 --out $OUT/$name.json 2>&1 | grep -v warp \
+      --batches 1 --dtype bfloat16 --repeats 10 --out $OUT/$name.json 2>&1 | grep -v "Failed to import" \
       | tail -3 | sed "s|^|[$flags] |" | tee -a $OUT/$name.txt
   done
 }
@@ -67,30 +74,55 @@ env_fast() {
 expert() {
   timeout 130 python3 -m experiments.evaluate --policy expert --tasks lift_tray --num_episodes 256 \
     --batch_size 256 --no_progress --out $OUT/expert_cap48 2>&1 \
-    | grep -v warp | tail -4 | tee $OUT/expert_cap48.txt
+    | grep -v "Failed to import" | tail -4 | tee $OUT/expert_cap48.txt
 }
 profile_env() {
   timeout 200 python3 -m experiments.profile_step --repeats 2 --top 30 \
     --what env:lift_tray:4096:physics,env:lift_tray:4096:control --out $OUT/prof_env 2>&1 \
-    | grep -v warp | tee $OUT/prof_env.txt | head -50
+    | grep -v "Failed to import" | tee $OUT/prof_env.txt | head -50
   rm -rf $OUT/prof_env/*/plugins
 }
 pointnet_ops() {
   timeout 90 python3 -m experiments.bench_pointnet_ops --batch 64 --no_top_k --repeats 5 \
-    --out $OUT/pointnet_ops.json 2>&1 | grep -v warp | tee $OUT/pointnet_ops.txt
+    --out $OUT/pointnet_ops.json 2>&1 | grep -v "Failed to import" | tee $OUT/pointnet_ops.txt
 }
 train() {
-  timeout 220 $train_cmd --out $OUT/train_f32grad.json 2>&1 | grep -v warp \
+  timeout 220 $train_cmd --out $OUT/train_f32grad.json 2>&1 | grep -v "Failed to import" \
     | tee $OUT/train_f32grad.txt | tail -4
 }
 train_native() {
   timeout 220 $train_cmd --set sa_gather_grad=native --out $OUT/train_native.json 2>&1 \
-    | grep -v warp | tee $OUT/train_native.txt | tail -4
+    | grep -v "Failed to import" | tee $OUT/train_native.txt | tail -4
 }
 infer() { infer_run infer_simple 60 simple_ddim5 "" "$cmdbuf"; }
 infer_all() {
   infer_run infer_cmdbuf 110 simple_ddim5,paper_ddim20 "" "$cmdbuf" \
     "$cmdbuf --xla_gpu_graph_min_graph_size=1"
+}
+infer_ab() {
+  [ -d .baseline/ppi_jax ] || { echo "infer_ab: no .baseline/ppi_jax (see the header)"; return; }
+  local r code dir
+  for r in 1 2; do
+    for code in base new; do
+      dir=$PWD
+      [ $code = base ] && dir=$PWD/.baseline
+      (cd "$dir" && PYTHONPATH=/tmp/site:$dir timeout 90 python3 -m experiments.bench_inference \
+        --cases simple_ddim5,paper_ddim20 --batches 1 --dtype bfloat16 --repeats 10 \
+        --out $OUT/infer_ab_$code$r.json 2>&1 | grep -v "Failed to import" \
+        | tee $OUT/infer_ab_$code$r.txt | tail -3 | sed "s|^|[$code$r] |")
+    done
+  done
+}
+fps() {
+  timeout 90 python3 -m experiments.bench_fps --unrolls 8 --pallas --repeats 10 \
+    --pallas_configs 4:select,8:select,16:select,32:select,8:scalar,16:scalar,32:scalar \
+    --out $OUT/fps.json 2>&1 | grep -v "Failed to import" | tee $OUT/fps.txt
+}
+# Command buffers off, so every kernel maps to its HLO op and source line.
+profile_infer() {
+  XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout 160 python3 -m experiments.profile_step \
+    --dtype bfloat16 --repeats 5 --top 40 --what sample:simple:1:ddim:5,sample:paper:1:ddim:20 --out $OUT/prof_infer 2>&1 \
+    | grep -v "Failed to import" | tee $OUT/prof_infer.txt | grep "^##"
 }
 
 for s in $steps; do "$s"; done

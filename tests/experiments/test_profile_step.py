@@ -44,9 +44,17 @@ def test_summarise_sums_by_source_and_op():
     s = ps.summarise(events, sources, calls=2, top=5)
     assert s["kernels_per_call"] == 1.5
     assert s["kernel_ms_per_call"] == pytest.approx(0.05)
-    assert s["by_source"][0] == {"name": "b.py:9", "ms_per_call": 0.03, "share": 0.6}
+    row = {"name": "b.py:9", "ms_per_call": 0.03, "share": 0.6, "kernels_per_call": 0.5}
+    assert s["by_source"][0] == row
     assert s["by_source"][1]["name"] == "a.py:3 mul"
-    assert s["by_op"][1] == {"name": "f.1", "ms_per_call": 0.02, "share": 0.4}
+    assert s["by_op"][1] == {
+        "name": "f.1", "ms_per_call": 0.02, "share": 0.4, "kernels_per_call": 1.0
+    }  # fmt: skip
+    # By kernels launched, the line with two short kernels comes first.
+    assert [r["name"] for r in s["by_source_count"]] == ["a.py:3 mul", "b.py:9"]
+    assert "| a.py:3 mul | 0.020 | 40.0 % | 1.0 |" in ps.format_summary(
+        dict(s, label="x", wall_ms_per_call=1.0, compile_s=1.0, matched=1.0)
+    )
 
 
 def test_overrides_parse_json_and_reject_unknown_keys():

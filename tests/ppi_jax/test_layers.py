@@ -279,6 +279,71 @@ def test_masked_context_token_has_no_influence(attention):
     assert np.abs(np.asarray(unmasked) - np.asarray(base)).max() > 1e-2
 
 
+def _jax_general_attention(p, query, context, cond, num_heads):
+    """The attention formula (softmax over the keys) in jax, for gradients; no positions."""
+    dense = lambda x, q: x @ q["kernel"] + q["bias"]
+    mod = dense(jax.nn.silu(cond), p["adaln"]["modulation"])[:, None]
+    scale, shift = jnp.split(mod, 2, axis=-1)
+    h = query * (1 + scale) + shift
+    split = lambda t: t.reshape(t.shape[0], t.shape[1], num_heads, -1)
+    q, k = split(dense(h, p["q_proj"])), split(dense(context, p["k_proj"]))
+    v = split(dense(context, p["v_proj"]))
+    w = layers.softmax_weights(q, k, None)  # (B, H, Lq, Lk)
+    out = jnp.einsum("bhqk,bkhd->bqhd", w, v).reshape(query.shape)
+    x = query + dense(out, p["out_proj"])
+    mu = x.mean(-1, keepdims=True)
+    var = ((x - mu) ** 2).mean(-1, keepdims=True)
+    return (x - mu) / jnp.sqrt(var + 1e-6) * p["norm"]["scale"] + p["norm"]["bias"]
+
+
+def test_one_key_attention_is_the_attention_formula_with_its_gradients():
+    # One key (the language token) takes a shortcut: every query receives v. Same values
+    # as the explicit softmax formula, with and without a mask, and the same gradients.
+    x = _inputs(8)
+    context = x["context"][:, :1]
+    module = layers.RelativeAttention(D, H)
+    variables = _random_variables(module, x["query"], context, cond=x["cond"])
+    out = module.apply(variables, x["query"], context, cond=x["cond"])
+    expected, weights = _np_attention(
+        variables["params"], x["query"], context, None, None, x["cond"], None, num_heads=H
+    )
+    np.testing.assert_array_equal(weights, 1.0)
+    np.testing.assert_allclose(np.asarray(out), expected, atol=1e-4)
+    for mask in (np.ones((B, 1), bool), np.zeros((B, 1), bool)):  # a masked row is uniform
+        masked = module.apply(variables, x["query"], context, cond=x["cond"], context_mask=mask)
+        np.testing.assert_array_equal(np.asarray(masked), np.asarray(out))
+    # Queries and cond change nothing but the residual: the output moves with the query.
+    moved = module.apply(variables, x["query"] * 2.0, context, cond=-x["cond"])
+    assert np.abs(np.asarray(moved) - np.asarray(out)).max() > 1e-2
+
+    def loss(fn):
+        return lambda p: jnp.sum(jnp.sin(fn(p)))
+
+    got = jax.grad(loss(lambda p: module.apply({"params": p}, x["query"], context, cond=x["cond"])))
+    ref = jax.grad(loss(lambda p: _jax_general_attention(p, x["query"], context, x["cond"], H)))
+    g_got, g_ref = got(variables["params"]), ref(variables["params"])
+    for path, a in jax.tree_util.tree_leaves_with_path(g_ref):
+        b = g_got
+        for key in path:
+            b = b[key.key]
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-5, err_msg=str(path))
+    # The queries' parameters get no gradient in either form (a one-element softmax).
+    assert float(jnp.abs(g_ref["q_proj"]["kernel"]).max()) < 1e-6
+    assert float(jnp.abs(g_ref["out_proj"]["kernel"]).max()) > 1e-3
+
+
+def test_one_key_attention_compiles_to_the_value_and_output_projections():
+    # The shortcut leaves AdaLN, q and k projections and the attention itself out of the
+    # compiled program: two dots (v_proj, out_proj), against five or more with four keys.
+    x = _inputs(9)
+    module = layers.RelativeAttention(D, H)
+    variables = _random_variables(module, x["query"], x["context"], cond=x["cond"])
+    apply = jax.jit(lambda c: module.apply(variables, x["query"], c, cond=x["cond"]))
+    dots = lambda c: apply.lower(c).compile().as_text().count(" dot(")
+    assert dots(x["context"][:, :1]) == 2
+    assert dots(x["context"]) >= 5
+
+
 def test_attention_without_adaln_ignores_cond():
     x = _inputs()
     module = layers.RelativeAttention(D, H, use_adaln=False)

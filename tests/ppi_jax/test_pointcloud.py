@@ -225,7 +225,19 @@ def test_fps_pallas_kernel_matches_reference_and_xla():
         for b in range(cloud.shape[0]):
             ok = np.ones(cloud.shape[1], bool) if mask is None else mask[b]
             assert got[b].tolist() == fps_ref(cloud[b], m, int(got[b, 0]), ok)
+        # Both ways the kernel writes its indices give the same ones.
+        from ppi_jax.fps_pallas import farthest_point_sample_pallas
+
+        ok = jnp.ones(cloud.shape[:2], bool) if mask is None else jnp.asarray(mask)
+        start = jnp.asarray(got[:, 0])
+        for store in ("select", "scalar"):
+            fps = farthest_point_sample_pallas(
+                jnp.asarray(cloud), m, start, ok, interpret=True, store=store
+            )
+            np.testing.assert_array_equal(np.asarray(fps), got, err_msg=store)
     assert set(got[0].tolist()) == set(range(27))
+    with pytest.raises(ValueError, match="store must be"):
+        farthest_point_sample_pallas(jnp.asarray(xyz), 4, start, ok, interpret=True, store="x")
     with pytest.raises(ValueError, match="implementation must be"):
         pc.farthest_point_sample(jnp.asarray(xyz), 4, implementation="cuda")
 
