@@ -83,9 +83,7 @@ def _fps_kernel(start_ref, x_ref, y_ref, z_ref, valid_ref, out_ref, *, num_sampl
 STORES = ("select", "scalar")
 
 
-@functools.partial(
-    jax.jit, static_argnames=("num_samples", "interpret", "num_warps", "store")
-)
+@functools.partial(jax.jit, static_argnames=("num_samples", "interpret", "num_warps", "store"))
 def farthest_point_sample_pallas(
     xyz: jax.Array,
     num_samples: int,
