@@ -24,7 +24,8 @@
 #   infer_ab [4 x 90]     simple DDIM 5 and paper DDIM 20 with the code in .baseline/ (an older
 #                         commit's ppi_jax, experiments, envs_mjx: `git archive REV ppi_jax
 #                         experiments envs_mjx | tar -x -C .baseline`; carry it) and with this
-#                         tree, alternating, twice; outputs infer_ab_{base,new}{1,2}.*
+#                         tree, alternating, twice (AB_ROUNDS=1: once); outputs
+#                         infer_ab_{base,new}{1,2}.*
 #   fps [90]              the FPS kernel alone: XLA loop vs Pallas kernel warps x store settings
 #   profile_infer [160]   where batch-1 sample spends its time (simple DDIM 5, paper DDIM 20):
 #                         kernels per call, device busy vs wall, by source line; traces kept
@@ -102,7 +103,7 @@ infer_all() {
 infer_ab() {
   [ -d .baseline/ppi_jax ] || { echo "infer_ab: no .baseline/ppi_jax (see the header)"; return; }
   local r code dir
-  for r in 1 2; do
+  for r in $(seq "${AB_ROUNDS:-2}"); do
     for code in base new; do
       dir=$PWD
       [ $code = base ] && dir=$PWD/.baseline
