@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# The most decisive GPU measurements of issues 3, 5 and 2 in ONE device call, for sessions
-# where a machine comes rarely (steps of gpu.sh; with little device time left, run a subset,
-# e.g. `bash benchmarks/scripts/gpu.sh infer env_default`):
-#   run(command="bash benchmarks/scripts/gpu_one.sh", carry=[".whl"], timeout_s=590)
-# Step timeouts add up to 580 s plus the install; only a call whose steps all run to their
-# limits loses the end of the last one.
-exec bash "$(dirname "$0")/gpu.sh" env_default env_fast train infer
+# The most decisive GPU measurements for the open issue 2 (batch-1 latency) in ONE device
+# call, for sessions where a machine comes rarely (steps of gpu.sh):
+#   run(command="bash benchmarks/scripts/gpu_one.sh", carry=[".whl", ".baseline"], timeout_s=590)
+# infer_ab once (this tree against .baseline/, see gpu.sh), the kernels-per-line profile,
+# the FPS kernel settings, then simple DDIM 5 with command buffers over the loop. Step
+# timeouts add up to 550 s plus the install; with little device time left run a subset,
+# e.g. `AB_ROUNDS=1 bash benchmarks/scripts/gpu.sh infer_ab`. The issue-3/5 steps
+# (env_default, env_fast, train) are `gpu_env.sh` and `gpu_pending.sh train`.
+export AB_ROUNDS=1
+exec bash "$(dirname "$0")/gpu.sh" infer_ab profile_infer fps infer
