@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     for b in batches:
         for n, m in LEVELS:
             xyz = jax.random.uniform(jax.random.PRNGKey(0), (b, n, 3))
-            reference = np.asarray(pointcloud.farthest_point_sample(xyz, m, unroll=unrolls[0]))
+            reference = None  # the first variant's indices (an XLA loop's)
             variants = [("xla", dict(unroll=u)) for u in unrolls]
             variants += [("pallas", dict(num_warps=w, store=st)) for w, st in pallas_configs]
             for impl, kw in variants:
@@ -121,7 +121,10 @@ def main(argv=None) -> int:
                     rows.append(dict(batch=b, points=n, centroids=m, implementation=impl, **kw,
                                      error=str(e)[:2000]))  # fmt: skip
                     continue
-                if not np.array_equal(np.asarray(out), reference):
+                out = np.asarray(out)
+                if reference is None:
+                    reference = out
+                elif not np.array_equal(out, reference):
                     raise AssertionError(f"{label} changed the FPS indices")
                 row = dict(batch=b, points=n, centroids=m, implementation=impl, **kw,
                            compile_s=compile_s, latency_ms=1e3 * seconds)  # fmt: skip

@@ -320,20 +320,20 @@ def format_summary(s: dict) -> str:
         f"{100 * s['matched']:.0f} % of events matched to HLO",
     ]
 
-    def table(title, rows):
-        out = ["", f"| {title} | ms/call | share | kernels/call |", "|---|---|---|---|"]
-        out += [
+    tables = (
+        ("source line primitive", s["by_source"]),
+        ("source line primitive, by kernels launched", s["by_source_count"]),
+        ("HLO op", s["by_op"][:15]),
+        ("kernel", s["by_kernel"][:15]),
+    )
+    for i, (title, rows) in enumerate(tables):
+        lines += [""] if i else []
+        lines += [f"| {title} | ms/call | share | kernels/call |", "|---|---|---|---|"]
+        lines += [
             f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % "
-            f"| {r.get('kernels_per_call', float('nan')):.1f} |"
+            f"| {r['kernels_per_call']:.1f} |"
             for r in rows
         ]
-        return out
-
-    lines += table("source line primitive", s["by_source"])[1:]
-    if "by_source_count" in s:
-        lines += table("source line primitive, by kernels launched", s["by_source_count"])
-    for title, key in (("HLO op", "by_op"), ("kernel", "by_kernel")):
-        lines += table(title, s[key][:15])
     return "\n".join(lines)
 
 

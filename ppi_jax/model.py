@@ -292,6 +292,7 @@ class PPIDenoiser(nn.Module):
         chex.assert_shape(query_points, (b, cfg.num_query, 3))
         scene_pos, scene_tokens = self.scene_encoder(points, features)
         cloud_tokens = self.cloud_mlp(features)
+        lang_token = self.lang_mlp(lang)[:, None, :]  # (B, 1, D)
         ctx = dict(
             # Keys and values of the full-cloud cross-attention layers: they depend on
             # neither the noisy actions nor the denoising step, so a sampler computes them
@@ -301,13 +302,12 @@ class PPIDenoiser(nn.Module):
             ),
             scene_pos=scene_pos,
             scene_tokens=scene_tokens,
-            lang_token=self.lang_mlp(lang)[:, None, :],
             proprio_emb=self.state_mlp(proprio.reshape(b, 16)),
             query_pos=query_points,
         )
         if self.use_keypose or self.use_continuous:
             # The language token's key and value, once per observation like cloud_kv.
-            ctx["lang_kv"] = self.lang_cross.project_context(ctx["lang_token"])
+            ctx["lang_kv"] = self.lang_cross.project_context(lang_token)
         if self.use_pointflow:
             ctx["query_tokens"] = self.query_mlp(query_points)
         else:

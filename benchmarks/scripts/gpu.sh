@@ -122,7 +122,8 @@ fps() {
 # Command buffers off, so every kernel maps to its HLO op and source line.
 profile_infer() {
   XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout 160 python3 -m experiments.profile_step \
-    --dtype bfloat16 --repeats 5 --top 40 --what sample:simple:1:ddim:5,sample:paper:1:ddim:20 --out $OUT/prof_infer 2>&1 \
+    --dtype bfloat16 --repeats 5 --top 40 --what sample:simple:1:ddim:5,sample:paper:1:ddim:20 \
+    --out $OUT/prof_infer 2>&1 \
     | grep -v "Failed to import" | tee $OUT/prof_infer.txt | grep "^##"
 }
 
