@@ -19,7 +19,8 @@
 #   train [220]           the paper train step, float32 gather gradient (default since session 6)
 #   train_native [220]    the same with the native gather gradient (371.3 samples/s in session 6)
 # issue 2 (batch 1 is launch-bound): CUDA graphs over the sampler's while loop too
-#   infer [2 x 60]        simple DDIM 5 without and with command buffers incl. WHILE, CONDITIONAL
+#   infer [3 x 50]        simple DDIM 5: default command buffers, also over WHILE and
+#                         CONDITIONAL, and command buffers off
 #   infer_all [3 x 110]   simple DDIM 5 and paper DDIM 20, also with min graph size 1
 #   infer_ab [4 x 90]     simple DDIM 5 and paper DDIM 20 with the code in .baseline/ (an older
 #                         commit's ppi_jax, experiments, envs_mjx: `git archive REV ppi_jax
@@ -95,7 +96,7 @@ train_native() {
   timeout 220 $train_cmd --set sa_gather_grad=native --out $OUT/train_native.json 2>&1 \
     | grep -v "Failed to import" | tee $OUT/train_native.txt | tail -4
 }
-infer() { infer_run infer_simple 60 simple_ddim5 "" "$cmdbuf"; }
+infer() { infer_run infer_simple 50 simple_ddim5 "" "$cmdbuf" "--xla_gpu_enable_command_buffer="; }
 infer_all() {
   infer_run infer_cmdbuf 110 simple_ddim5,paper_ddim20 "" "$cmdbuf" \
     "$cmdbuf --xla_gpu_graph_min_graph_size=1"
