@@ -3,8 +3,8 @@
 FPS is the one sequential piece of the scene encoder (3072 then 1024 picks
 for the paper preset), so at batch 1 on a GPU its loop overhead can dominate
 the encoder. This times ``ppi_jax.pointcloud.farthest_point_sample`` for the
-paper's two levels at several ``unroll`` values of the XLA loop and, with
-``--pallas`` (GPU), the one-kernel Pallas version (`ppi_jax.fps_pallas`),
+paper's two levels (or those ``--levels`` names) at several ``unroll`` values of
+the XLA loop and, with ``--pallas`` (GPU), the one-kernel Pallas version (`ppi_jax.fps_pallas`),
 checks that every variant gives the same indices, prints a table and writes JSON.
 
     python -m experiments.bench_fps                       # CPU
@@ -32,6 +32,18 @@ import numpy as np
 from ppi_jax import pointcloud
 
 LEVELS = ((6144, 3072), (3072, 1024))  # (points in, centroids out) of the paper preset
+SIMPLE_LEVELS = ((512, 256), (256, 64))  # the simple preset's
+
+
+def parse_levels(text: str) -> list[tuple[int, int]]:
+    """'6144:3072,512:256' -> [(6144, 3072), (512, 256)]; bad entries raise SystemExit."""
+    levels = []
+    for item in filter(None, text.split(",")):
+        n, _, m = item.partition(":")
+        if not (n.isdigit() and m.isdigit()) or not 1 <= int(m) <= int(n):
+            raise SystemExit(f"--levels entry {item!r}: expected POINTS:CENTROIDS, 1 <= C <= P")
+        levels.append((int(n), int(m)))
+    return levels
 
 
 def time_call(fn, *args, repeats: int) -> tuple[float, float, object]:
@@ -89,11 +101,18 @@ def main(argv=None) -> int:
         default="8:select",
         help="comma list of WARPS:STORE settings of the Pallas kernel (with --pallas)",
     )
+    ap.add_argument(
+        "--levels",
+        default=",".join(f"{n}:{m}" for n, m in LEVELS),
+        help="comma list of POINTS:CENTROIDS (default the paper's levels; the simple "
+        "preset's are " + ",".join(f"{n}:{m}" for n, m in SIMPLE_LEVELS) + ")",
+    )
     ap.add_argument("--out", default="bench_fps.json")
     args = ap.parse_args(argv)
     unrolls = [int(u) for u in args.unrolls.split(",")]
     batches = [int(b) for b in args.batches.split(",")]
     pallas_configs = parse_pallas_configs(args.pallas_configs) if args.pallas else []
+    levels = parse_levels(args.levels)
     device = jax.devices()[0]
     machine = (
         f"{getattr(device, 'device_kind', device)} ({jax.default_backend()}), jax {jax.__version__}"
@@ -102,7 +121,7 @@ def main(argv=None) -> int:
     print(f"# {machine}, {platform.machine()}")
     print("batch | points -> centroids | variant | compile_s | latency_ms")
     for b in batches:
-        for n, m in LEVELS:
+        for n, m in levels:
             xyz = jax.random.uniform(jax.random.PRNGKey(0), (b, n, 3))
             reference = None  # the first variant's indices (an XLA loop's)
             variants = [("xla", dict(unroll=u)) for u in unrolls]

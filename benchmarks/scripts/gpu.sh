@@ -27,7 +27,8 @@
 #                         experiments envs_mjx | tar -x -C .baseline`; carry it) and with this
 #                         tree, alternating, twice (AB_ROUNDS=1: once); outputs
 #                         infer_ab_{base,new}{1,2}.*
-#   fps [90]              the FPS kernel alone: XLA loop vs Pallas kernel warps x store settings
+#   fps [60 + 40]         the FPS kernel alone: XLA loop vs Pallas kernel warps x store settings,
+#                         at the paper's levels, then the simple preset's (512 -> 256 -> 64)
 #   profile_infer [160]   where batch-1 sample spends its time (simple DDIM 5, paper DDIM 20):
 #                         kernels per call, device busy vs wall, by source line; traces kept
 set -u
@@ -116,9 +117,12 @@ infer_ab() {
   done
 }
 fps() {
-  timeout 90 python3 -m experiments.bench_fps --unrolls 8 --pallas --repeats 10 \
-    --pallas_configs 4:select,8:select,16:select,32:select,8:scalar,16:scalar,32:scalar \
+  timeout 60 python3 -m experiments.bench_fps --unrolls 8 --pallas --repeats 10 \
+    --pallas_configs 4:select,8:select,16:select,8:scalar,16:scalar \
     --out $OUT/fps.json 2>&1 | grep -v "Failed to import" | tee $OUT/fps.txt
+  timeout 40 python3 -m experiments.bench_fps --unrolls 8 --pallas --repeats 10 \
+    --levels 512:256,256:64 --pallas_configs 1:select,2:select,4:select,8:select,1:scalar,2:scalar \
+    --out $OUT/fps_simple.json 2>&1 | grep -v "Failed to import" | tee $OUT/fps_simple.txt
 }
 # Command buffers off, so every kernel maps to its HLO op and source line.
 profile_infer() {
