@@ -9,6 +9,9 @@ Cases (name: preset, sampler, steps):
 Latency is the wall time of one jitted ``sample`` call (scene encoding and the
 whole denoising loop), after compilation, median over repeats, with
 ``block_until_ready``. Random weights and random inputs of the real shapes.
+``overhead_ms`` is the same for a compiled function that takes the same
+arguments and does almost nothing: the fixed cost of one call (argument
+handling, launch, synchronisation) inside ``latency_ms``.
 
 Usage:
   python -m experiments.bench_inference                      # CPU defaults
@@ -43,6 +46,25 @@ CASES = {
 CPU_DEFAULT = {"cpu_ddim10": (1, 64), "simple_ddim5": (1,)}
 
 
+def _noop(params, obs, key):
+    """Takes every argument of ``sample`` (kept: ``keep_unused``) and does almost nothing."""
+    del params, key
+    return obs["proprio"][0, 0, 0] + 1.0
+
+
+def time_calls(compiled, params, obs, keys, budget_s: float = 60.0) -> list[float]:
+    """Seconds of ``compiled(params, obs, key)`` to ``block_until_ready``, one per key
+    (stops early once ``budget_s`` is spent, so slow cases stay bounded)."""
+    times = []
+    for key in keys:
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(params, obs, key))
+        times.append(time.perf_counter() - t0)
+        if sum(times) > budget_s:
+            break
+    return times
+
+
 def bench_case(name, batches, repeats, dtype, fps="auto", overrides=()):
     preset, sampler, steps, default_batches = CASES[name]
     cfg = presets.model_config(preset)
@@ -65,14 +87,12 @@ def bench_case(name, batches, repeats, dtype, fps="auto", overrides=()):
         compiled = fn.lower(params, obs, jax.random.PRNGKey(2)).compile()
         compile_s = time.perf_counter() - t0
         jax.block_until_ready(compiled(params, obs, jax.random.PRNGKey(3)))  # warm-up
-        times = []
-        for r in range(repeats):
-            t0 = time.perf_counter()
-            out = compiled(params, obs, jax.random.PRNGKey(10 + r))
-            jax.block_until_ready(out)
-            times.append(time.perf_counter() - t0)
-            if sum(times) > 60:  # keep slow cases bounded
-                break
+        # Keys made before timing: an eager PRNGKey is a dispatch of its own.
+        keys = jax.block_until_ready([jax.random.PRNGKey(10 + r) for r in range(repeats)])
+        times = time_calls(compiled, params, obs, keys)
+        noop = jax.jit(_noop, keep_unused=True).lower(params, obs, keys[0]).compile()
+        jax.block_until_ready(noop(params, obs, keys[0]))
+        overhead = statistics.median(time_calls(noop, params, obs, keys))
         med = statistics.median(times)
         rows.append(
             dict(
@@ -84,6 +104,7 @@ def bench_case(name, batches, repeats, dtype, fps="auto", overrides=()):
                 params=n_params,
                 compile_s=round(compile_s, 2),
                 latency_ms=round(med * 1e3, 2),
+                overhead_ms=round(overhead * 1e3, 3),
                 per_step_ms=round(med * 1e3 / (1000 if sampler == "ddpm" else steps), 3),
                 samples_per_s=round(b / med, 1),
                 repeats=len(times),
@@ -93,7 +114,10 @@ def bench_case(name, batches, repeats, dtype, fps="auto", overrides=()):
     return rows
 
 
-HEADER = ("case", "batch", "params", "compile_s", "latency_ms", "per_step_ms", "samples_per_s")
+HEADER = (
+    "case", "batch", "params", "compile_s", "latency_ms", "overhead_ms", "per_step_ms",
+    "samples_per_s",
+)  # fmt: skip
 
 
 def _fmt(row):

@@ -26,7 +26,7 @@
 #                         commit's ppi_jax, experiments, envs_mjx: `git archive REV ppi_jax
 #                         experiments envs_mjx | tar -x -C .baseline`; carry it) and with this
 #                         tree, alternating, twice (AB_ROUNDS=1: once); outputs
-#                         infer_ab_{base,new}{1,2}.*
+#                         infer_ab_{base,new}{1,2}.*; both timed by this tree's bench_inference
 #   fps [60 + 40]         the FPS kernel alone: XLA loop vs Pallas kernel warps x store settings,
 #                         at the paper's levels, then the simple preset's (512 -> 256 -> 64)
 #   profile_infer [160]   where batch-1 sample spends its time (simple DDIM 5, paper DDIM 20):
@@ -104,6 +104,8 @@ infer_all() {
 }
 infer_ab() {
   [ -d .baseline/ppi_jax ] || { echo "infer_ab: no .baseline/ppi_jax (see the header)"; return; }
+  # Both sides timed by this tree's benchmark (it times more carefully than older copies).
+  cp experiments/bench_inference.py .baseline/experiments/
   local r code dir
   for r in $(seq "${AB_ROUNDS:-2}"); do
     for code in base new; do
