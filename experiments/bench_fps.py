@@ -29,19 +29,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppi_jax import pointcloud
+from ppi_jax import pointcloud, presets
 
-LEVELS = ((6144, 3072), (3072, 1024))  # (points in, centroids out) of the paper preset
-SIMPLE_LEVELS = ((512, 256), (256, 64))  # the simple preset's
+
+def preset_levels(preset: str) -> list[tuple[int, int]]:
+    """(points in, centroids out) of each PointNet++ level of a model preset."""
+    cfg = presets.model_config(preset)
+    sizes = [cfg.num_points] + [level["num_centroids"] for level in cfg.sa_levels]
+    return list(zip(sizes[:-1], sizes[1:], strict=True))
 
 
 def parse_levels(text: str) -> list[tuple[int, int]]:
-    """'6144:3072,512:256' -> [(6144, 3072), (512, 256)]; bad entries raise SystemExit."""
+    """'6144:3072,simple' -> [(6144, 3072), (512, 256), (256, 64)]: POINTS:CENTROIDS pairs
+    or preset names (their levels); bad entries raise SystemExit."""
     levels = []
     for item in filter(None, text.split(",")):
+        if item in presets.PRESETS:
+            levels += preset_levels(item)
+            continue
         n, _, m = item.partition(":")
         if not (n.isdigit() and m.isdigit()) or not 1 <= int(m) <= int(n):
-            raise SystemExit(f"--levels entry {item!r}: expected POINTS:CENTROIDS, 1 <= C <= P")
+            raise SystemExit(
+                f"--levels entry {item!r}: expected POINTS:CENTROIDS, 1 <= C <= P, or one of "
+                f"{presets.PRESETS}"
+            )
         levels.append((int(n), int(m)))
     return levels
 
@@ -103,9 +114,9 @@ def main(argv=None) -> int:
     )
     ap.add_argument(
         "--levels",
-        default=",".join(f"{n}:{m}" for n, m in LEVELS),
-        help="comma list of POINTS:CENTROIDS (default the paper's levels; the simple "
-        "preset's are " + ",".join(f"{n}:{m}" for n, m in SIMPLE_LEVELS) + ")",
+        default="paper",
+        help="comma list of POINTS:CENTROIDS pairs or preset names (a preset's PointNet++ "
+        "levels; default: paper, i.e. 6144:3072,3072:1024)",
     )
     ap.add_argument("--out", default="bench_fps.json")
     args = ap.parse_args(argv)

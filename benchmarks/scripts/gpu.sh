@@ -123,7 +123,7 @@ fps() {
     --pallas_configs 4:select,8:select,16:select,8:scalar,16:scalar \
     --out $OUT/fps.json 2>&1 | grep -v "Failed to import" | tee $OUT/fps.txt
   timeout 40 python3 -m experiments.bench_fps --unrolls 8 --pallas --repeats 10 \
-    --levels 512:256,256:64 --pallas_configs 1:select,2:select,4:select,8:select,1:scalar,2:scalar \
+    --levels simple --pallas_configs 1:select,2:select,4:select,8:select,1:scalar,2:scalar \
     --out $OUT/fps_simple.json 2>&1 | grep -v "Failed to import" | tee $OUT/fps_simple.txt
 }
 # Command buffers off, so every kernel maps to its HLO op and source line.

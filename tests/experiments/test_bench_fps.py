@@ -9,8 +9,11 @@ from experiments import bench_fps
 
 def test_parse_levels_and_configs():
     assert bench_fps.parse_levels("512:256,256:64") == [(512, 256), (256, 64)]
+    # Preset names stand for their PointNet++ levels (REFERENCE: paper 6144 -> 3072 -> 1024).
+    assert bench_fps.parse_levels("paper,40:9") == [(6144, 3072), (3072, 1024), (40, 9)]
+    assert bench_fps.parse_levels("simple") == [(512, 256), (256, 64)]
     assert bench_fps.parse_pallas_configs("1:select,16:scalar") == [(1, "select"), (16, "scalar")]
-    for bad in ("512", "64:128", "a:b", "64:0"):
+    for bad in ("512", "64:128", "a:b", "64:0", "tiny"):
         with pytest.raises(SystemExit, match="--levels entry"):
             bench_fps.parse_levels(bad)
     with pytest.raises(SystemExit, match="--pallas_configs entry"):
