@@ -75,6 +75,7 @@ class LabelSettings(NamedTuple):
     pad_to: int
     vel_threshold: float
     arm_joints: int
+    padding: str = "linspace"
 
 
 def label_settings(model_cfg, data_cfg) -> LabelSettings:
@@ -87,6 +88,7 @@ def label_settings(model_cfg, data_cfg) -> LabelSettings:
         pad_to=int(data_cfg.pad_to),
         vel_threshold=float(data_cfg.vel_threshold),
         arm_joints=int(data_cfg.arm_joints),
+        padding=str(data_cfg.get("keyframe_padding", "linspace")),
     )
 
 
@@ -235,6 +237,7 @@ def episode_labels(
         vel_threshold=settings.vel_threshold,
         cooldown=settings.cooldown,
         pad_to=settings.pad_to,
+        padding=settings.padding,
     )
     next_kf = labels.next_keyframes(keyframes, t, settings.num_keyposes)
     pose = np.asarray(frames["object_pose"][:, tracked_object], np.float64)  # (T, 7)

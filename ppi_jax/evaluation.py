@@ -67,6 +67,7 @@ class KeyframeRule(NamedTuple):
     cooldown: int = 10
     pad_to: int = 10
     arm_joints: int = 7
+    padding: str = "linspace"
 
 
 DEFAULT_RULE = KeyframeRule()
@@ -82,6 +83,7 @@ def keyframe_rule(data_cfg=None) -> KeyframeRule:
         cooldown=int(data_cfg.get("cooldown", d.cooldown)),
         pad_to=int(data_cfg.get("pad_to", d.pad_to)),
         arm_joints=int(data_cfg.get("arm_joints", d.arm_joints)),
+        padding=str(data_cfg.get("keyframe_padding", d.padding)),
     )
 
 
@@ -171,7 +173,7 @@ def true_keyframe_targets(
     length = vel.shape[0]
     kf = labels.keyframe_indices(
         vel, openness, vel_threshold=rule.vel_threshold, cooldown=rule.cooldown,
-        pad_to=rule.pad_to,
+        pad_to=rule.pad_to, padding=rule.padding,
     )  # fmt: skip
     calls = np.asarray(call_steps, np.int64)
     scored = calls < kf.max()

@@ -12,9 +12,16 @@ is a keyframe when either gripper's open/closed state changes, both arms are
 stopped, or i is the last step. After a stop the cooldown restarts
 (``cooldown`` steps; 10 in PPI, 4 in the peers). If the last two keyframes are
 adjacent the earlier is dropped. PPI pads each episode to ``pad_to`` keyframes
-by adding evenly spaced extra frames; here the padding repeatedly splits the
-largest gap between consecutive keyframes (step 0 counts as the start) at its
-midpoint, which spreads the extra frames evenly and is deterministic.
+by adding extra frames (``padding``):
+
+- ``"linspace"`` (the authors' rule): the extra frames are
+  ``rest[linspace(0, len(rest) - 1, pad_to - Kf)]`` (indices truncated to int)
+  over ``rest``, every step that is not a keyframe, step 0 and T-2 included.
+  So step 0 is always one of them when any frame is added; it is never a
+  "next" keyframe of any step, so in effect one fewer frame is added.
+- ``"bisect"``: repeatedly split the largest gap between consecutive
+  keyframes (step 0 counts as the start) at its midpoint; every added frame
+  lies in [1, T-1].
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ def keyframe_indices(
     vel_threshold: float = 0.1,
     cooldown: int = 10,
     pad_to: int = 10,
+    padding: str = "linspace",
 ) -> np.ndarray:
     """Keyframe steps of one bimanual episode.
 
@@ -44,8 +52,10 @@ def keyframe_indices(
       vel_threshold: a joint counts as still when |velocity| <= this.
       cooldown: steps after a detected stop before the next stop can count.
       pad_to: pad to at least this many keyframes (0 disables padding).
+      padding: ``"linspace"`` or ``"bisect"`` (module docstring).
     Returns:
-      (Kf,) int64 sorted unique keyframe steps, all in [1, T-1].
+      (Kf,) int64 sorted unique keyframe steps, in [1, T-1] except the step 0 that
+      ``"linspace"`` padding adds.
     """
     joint_vel = np.asarray(joint_vel)
     closed = gripper_closed(openness)
@@ -69,15 +79,34 @@ def keyframe_indices(
             keyframes.append(i)
     if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
         keyframes.pop(-2)
-    return pad_keyframes(np.asarray(keyframes, np.int64), n, pad_to)
+    return pad_keyframes(np.asarray(keyframes, np.int64), n, pad_to, padding)
 
 
-def pad_keyframes(keyframes: np.ndarray, num_steps: int, pad_to: int) -> np.ndarray:
-    """Adds frames at the midpoints of the largest gaps until ``pad_to`` are present.
+PADDINGS = ("linspace", "bisect")
 
-    keyframes: (Kf,) sorted steps in [1, num_steps-1]. Gaps of one step cannot
-    be split, so episodes shorter than ``pad_to`` steps get fewer frames.
+
+def pad_keyframes(
+    keyframes: np.ndarray, num_steps: int, pad_to: int, padding: str = "linspace"
+) -> np.ndarray:
+    """Adds frames until ``pad_to`` are present (module docstring: ``padding``).
+
+    keyframes: (Kf,) sorted steps in [1, num_steps-1]. ``"linspace"`` can repeat a
+    step when fewer non-keyframe steps than missing frames exist (the result is
+    unique, so shorter); ``"bisect"`` cannot split gaps of one step. Either way
+    episodes shorter than ``pad_to`` steps get fewer frames.
+    Returns (Kf',) int64 sorted unique steps.
     """
+    if padding not in PADDINGS:
+        raise ValueError(f"keyframe padding={padding!r}; valid: {PADDINGS}")
+    if padding == "linspace":
+        kf = np.asarray(keyframes, np.int64)
+        if pad_to <= kf.size:
+            return np.unique(kf)
+        rest = np.setdiff1d(np.arange(num_steps), kf)
+        if rest.size == 0:
+            return np.unique(kf)
+        picks = np.linspace(0, rest.size - 1, num=pad_to - kf.size).astype(np.int64)
+        return np.unique(np.concatenate([kf, rest[picks]]))
     kf = sorted(int(k) for k in keyframes)
     while len(kf) < pad_to:
         edges = [0] + kf

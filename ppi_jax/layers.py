@@ -25,17 +25,22 @@ from ppi_jax import rotary
 Dtype = Any
 
 
-def sinusoidal_embedding(x: jax.Array, dim: int, max_period: float = 10000.0) -> jax.Array:
+def sinusoidal_embedding(
+    x: jax.Array, dim: int, max_period: float = 10000.0, shift: int = 0
+) -> jax.Array:
     """Sinusoidal embedding of scalars (denoising steps, token indices).
 
     ``emb = [sin(x f_0), ..., sin(x f_{h-1}), cos(x f_0), ..., cos(x f_{h-1})]`` with
-    ``h = dim / 2`` and ``f_k = max_period ** (-k / h)``, so ``emb(a) . emb(b)``
-    depends only on ``a - b``.
+    ``h = dim / 2`` and ``f_k = max_period ** (-k / (h - shift))``, so ``emb(a) . emb(b)``
+    depends only on ``a - b``. ``shift=1`` is the authors' form (their slowest
+    frequency is exactly ``1 / max_period``), ``shift=0`` the "Attention is all you
+    need" one.
 
     Args:
       x: (...,) float or int values.
-      dim: even embedding size >= 2.
+      dim: even embedding size >= 2 (>= 4 when shift=1).
       max_period: period of the slowest frequency, times 2 pi.
+      shift: 0 or 1, see above.
 
     Returns:
       (..., dim) float32.
@@ -44,8 +49,10 @@ def sinusoidal_embedding(x: jax.Array, dim: int, max_period: float = 10000.0) ->
         raise ValueError(f"sinusoidal embedding dim must be an even int >= 2, got {dim!r}")
     if max_period <= 0:
         raise ValueError(f"max_period must be > 0, got {max_period}")
+    if shift not in (0, 1) or dim // 2 - shift < 1:
+        raise ValueError(f"sinusoidal embedding shift must be 0 or 1 below dim/2, got {shift!r}")
     half = dim // 2
-    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / (half - shift))
     angles = jnp.asarray(x, jnp.float32)[..., None] * freqs
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
@@ -94,13 +101,23 @@ class AdaLN(nn.Module):
         return x * (1 + scale) + shift
 
 
+FFN_RESIDUALS = ("modulated", "raw")
+
+
 class FeedForward(nn.Module):
-    """Post-LN feed-forward block ``LayerNorm(x + W2 relu(W1 AdaLN(x)))``."""
+    """Post-LN feed-forward block with AdaLN.
+
+    ``residual="modulated"`` (the authors' form): ``a = AdaLN(x)``, output
+    ``LayerNorm(a + W2 relu(W1 a))``; ``"raw"``: ``LayerNorm(x + W2 relu(W1 AdaLN(x)))``.
+    The two agree while AdaLN is the identity (at initialisation) and without a
+    condition.
+    """
 
     width: int
     hidden: int
     use_adaln: bool = True
     dtype: Dtype | None = None
+    residual: str = "modulated"
 
     @nn.compact
     def __call__(self, x: jax.Array, cond: jax.Array | None = None) -> jax.Array:
@@ -108,12 +125,15 @@ class FeedForward(nn.Module):
         _check_tokens(x, self.width, "FeedForward input")
         if self.hidden < 1:
             raise ValueError(f"FeedForward hidden must be >= 1, got {self.hidden}")
-        h = x
+        if self.residual not in FFN_RESIDUALS:
+            raise ValueError(f"FeedForward residual={self.residual!r}; valid: {FFN_RESIDUALS}")
+        a = x
         if self.use_adaln and cond is not None:
-            h = AdaLN(self.width, dtype=self.dtype, name="adaln")(x, cond)
-        h = nn.Dense(self.hidden, dtype=self.dtype, name="dense_in")(h)
+            a = AdaLN(self.width, dtype=self.dtype, name="adaln")(x, cond)
+        h = nn.Dense(self.hidden, dtype=self.dtype, name="dense_in")(a)
         h = nn.Dense(self.width, dtype=self.dtype, name="dense_out")(nn.relu(h))
-        return nn.LayerNorm(dtype=self.dtype, name="norm")(x + h)
+        skip = a if self.residual == "modulated" else x
+        return nn.LayerNorm(dtype=self.dtype, name="norm")(skip + h)
 
 
 def attention_kernel(requested: str | None, q: jax.Array, k: jax.Array) -> str | None:
@@ -168,8 +188,10 @@ def softmax_weights(q: jax.Array, k: jax.Array, mask: jax.Array | None) -> jax.A
 class RelativeAttention(nn.Module):
     """Multi-head attention with rotary 3D positions and a post-LN residual.
 
-    ``context=None`` is self-attention: keys and values come from the
-    (AdaLN-modulated) query tokens and their positions are ``query_pos``.
+    ``context=None`` is self-attention: keys and values come from the query
+    tokens themselves (``adaln_kv=False``, the authors' form: only the queries
+    are AdaLN-modulated) or from the modulated tokens (``adaln_kv=True``), and
+    their positions are ``query_pos``.
     Positions are optional (both or neither): without them no rotary encoding
     is applied (the language-token cross-attention).
 
@@ -188,6 +210,7 @@ class RelativeAttention(nn.Module):
     use_adaln: bool = True
     dtype: Dtype | None = None
     attention_implementation: str | None = None
+    adaln_kv: bool = False
 
     def setup(self):
         if self.width < 1 or self.num_heads < 1:
@@ -278,7 +301,7 @@ class RelativeAttention(nn.Module):
             h = query
         if context_kv is None:
             if context is None:
-                context, context_pos = h, query_pos
+                context, context_pos = (h if self.adaln_kv else query), query_pos
             _check_tokens(context, self.width, "context")
             if context.shape[0] != query.shape[0]:
                 raise ValueError(
@@ -387,8 +410,45 @@ class RelativeAttention(nn.Module):
         return softmax_weights(q, k, mask)
 
 
+class TokenAttention(nn.Module):
+    """Cross-attention to ONE context token, in closed form: ``LayerNorm(x + W_o v)``.
+
+    With a single key every query's softmax weight is exactly 1, so the
+    attention output is the token's projected value for every query, whatever
+    the query, its positions or an AdaLN condition; query and key projections
+    cannot reach the output. This module keeps only the parameters that can:
+    the value and output projections and the LayerNorm (the authors' language
+    layer without its inert query/key weights; ``RelativeAttention`` computes the
+    same for a one-token context).
+    """
+
+    width: int
+    dtype: Dtype | None = None
+
+    def setup(self):
+        self.v_proj = nn.Dense(self.width, dtype=self.dtype)
+        self.out_proj = nn.Dense(self.width, dtype=self.dtype)
+        self.norm = nn.LayerNorm(dtype=self.dtype)
+
+    def project_context(self, token: jax.Array) -> jax.Array:
+        """token: (B, 1, D) -> its output contribution ``W_o W_v token`` (B, 1, D)."""
+        _check_tokens(token, self.width, "context token")
+        if token.shape[1] != 1:
+            raise ValueError(f"TokenAttention takes one context token, got {token.shape}")
+        return self.out_proj(self.v_proj(token))
+
+    def __call__(self, x: jax.Array, context_out: jax.Array) -> jax.Array:
+        """x: (B, L, D), context_out: ``project_context(token)`` (B, 1, D) -> (B, L, D)."""
+        _check_tokens(x, self.width, "query")
+        return self.norm(x + context_out)
+
+
 class AttentionBlock(nn.Module):
-    """One (self- or cross-) ``RelativeAttention`` layer followed by a ``FeedForward``."""
+    """One (self- or cross-) ``RelativeAttention`` layer followed by a ``FeedForward``.
+
+    ``adaln_kv`` goes to the attention, ``ffn_residual`` to the feed-forward's
+    ``residual``.
+    """
 
     width: int
     num_heads: int
@@ -396,6 +456,8 @@ class AttentionBlock(nn.Module):
     use_adaln: bool = True
     dtype: Dtype | None = None
     attention_implementation: str | None = None
+    adaln_kv: bool = False
+    ffn_residual: str = "modulated"
 
     def setup(self):
         self.attention = RelativeAttention(
@@ -404,9 +466,14 @@ class AttentionBlock(nn.Module):
             use_adaln=self.use_adaln,
             dtype=self.dtype,
             attention_implementation=self.attention_implementation,
+            adaln_kv=self.adaln_kv,
         )
         self.ffn = FeedForward(
-            self.width, self.ffn_hidden, use_adaln=self.use_adaln, dtype=self.dtype
+            self.width,
+            self.ffn_hidden,
+            use_adaln=self.use_adaln,
+            dtype=self.dtype,
+            residual=self.ffn_residual,
         )
 
     def project_context(self, context, context_pos=None):
@@ -447,6 +514,8 @@ class _StackLayer(nn.Module):
     use_adaln: bool
     dtype: Dtype | None
     attention_implementation: str | None
+    adaln_kv: bool
+    ffn_residual: str
     num_queries: int | None = None
 
     @nn.compact
@@ -458,6 +527,8 @@ class _StackLayer(nn.Module):
             use_adaln=self.use_adaln,
             dtype=self.dtype,
             attention_implementation=self.attention_implementation,
+            adaln_kv=self.adaln_kv,
+            ffn_residual=self.ffn_residual,
             name="block",
         )
         return block(x, x_pos, cond, context_mask=mask, num_queries=self.num_queries), None
@@ -497,6 +568,8 @@ class AttentionStack(nn.Module):
     remat: bool = False
     unroll: int = 1
     prefix_outputs: bool = False
+    adaln_kv: bool = False
+    ffn_residual: str = "modulated"
 
     @nn.compact
     def __call__(
@@ -524,6 +597,8 @@ class AttentionStack(nn.Module):
             self.use_adaln,
             self.dtype,
             self.attention_implementation,
+            self.adaln_kv,
+            self.ffn_residual,
         )
         num_scanned = self.num_layers - 1 if self.prefix_outputs else self.num_layers
         layer_cls = nn.remat(_StackLayer) if self.remat else _StackLayer

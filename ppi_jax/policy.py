@@ -81,10 +81,20 @@ def check_batch(cfg, batch: dict, with_targets: bool) -> int:
 
 
 def module_config(cfg, normalizer: normalize.Normalizer):
-    """Copy of ``cfg`` with PointNet++ radii converted to normalised units."""
+    """Copy of ``cfg`` with the PointNet++ frame resolved for the normaliser.
+
+    ``sa_frame="metres"``: radii converted to normalised units (``r / pos_scale``).
+    ``"box"``: radii stay in per-axis box units and ``sa_axis_scale`` (3,) maps
+    normalised positions into them (``u = x_n * pos_scale / sa_box_half``, up to a
+    translation, which PointNet++ does not see).
+    """
     scale = float(normalizer.pos_scale)
     mc = ml_collections.ConfigDict(cfg.to_dict())
-    mc.sa_levels = [dict(lvl, radius=float(lvl["radius"]) / scale) for lvl in cfg.sa_levels]
+    if cfg.sa_frame == "box":
+        mc.sa_axis_scale = [scale / float(h) for h in cfg.sa_box_half]
+    else:
+        mc.sa_levels = [dict(lvl, radius=float(lvl["radius"]) / scale) for lvl in cfg.sa_levels]
+        mc.sa_axis_scale = []
     mc.lock()
     return mc
 
@@ -105,6 +115,71 @@ def _l1(x):
     return jnp.sum(per_arm)
 
 
+def _l1_joint(*xs):
+    """``_l1`` of the residuals of several token groups taken as one group.
+
+    xs: arrays (B, 2, T_i, ...) with equal trailing dims; per arm one mean over
+    all sum(T_i) tokens (the authors' reduction over 50 continuous + 4 keypose
+    tokens), summed over arms.
+    """
+    return _l1(jnp.concatenate(xs, axis=2))
+
+
+def open_value(cfg, raw):
+    """Openness in [0, 1] from the model's raw openness output (``model.open_head``)."""
+    if cfg.open_head == "regress":
+        return jnp.clip((raw + 1.0) / 2.0, 0.0, 1.0)
+    return jax.nn.sigmoid(raw)
+
+
+def loss_terms(cfg, out, targets) -> tuple[jax.Array, dict]:
+    """The weighted loss of a denoiser output and its targets.
+
+    Args:
+      cfg: model config (``loss`` weights, ``loss_reduction``, ``open_head``).
+      out: ``PPIDenoiser.denoise`` output.
+      targets: per predicted group ``name`` in ("keypose", "action"): ``name_eps_pos``
+        (B,2,T,3), ``name_eps_rot`` (B,2,T,4), ``name_open`` (B,2,T) in [0, 1]; and
+        ``pointflow`` (B,K,Nq,3) normalised, when predicted.
+    Returns:
+      (loss, metrics): per-term L1 values (unweighted) and ``loss``.
+    """
+    w = cfg.loss
+    regress = cfg.open_head == "regress"
+    names = [n for n in ("keypose", "action") if f"{n}_eps_pos" in out]
+    res = {}
+    metrics = {}
+    for name in names:
+        open_pred = out[f"{name}_open"]
+        open_res = (
+            open_pred - (2.0 * targets[f"{name}_open"] - 1.0)
+            if regress
+            else jax.nn.sigmoid(open_pred) - targets[f"{name}_open"]
+        )
+        res[name] = dict(
+            pos=out[f"{name}_eps_pos"] - targets[f"{name}_eps_pos"],
+            rot=out[f"{name}_eps_rot"] - targets[f"{name}_eps_rot"],
+            open=open_res,
+        )
+        metrics.update({f"{name}_{k}": _l1(v) for k, v in res[name].items()})
+    total = 0.0
+    if cfg.loss_reduction == "joint" and names:
+        for term, weight in (("pos", w.w_pos), ("rot", w.w_rot), ("open", w.w_open)):
+            total = total + weight * _l1_joint(*(res[n][term] for n in names))
+    else:
+        for name in names:
+            total = total + sum(
+                weight * metrics[f"{name}_{term}"]
+                for term, weight in (("pos", w.w_pos), ("rot", w.w_rot), ("open", w.w_open))
+            )
+    if "pointflow" in out:
+        l_pf = jnp.mean(jnp.abs(out["pointflow"] - targets["pointflow"]))
+        metrics["pointflow"] = l_pf
+        total = total + w.w_pointflow * l_pf
+    metrics["loss"] = total
+    return total, metrics
+
+
 def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
     """Builds the policy functions of a model config (``presets.model_config``)."""
     presets.validate(cfg)
@@ -118,7 +193,6 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
     rot_sched = diffusion.make_schedule(
         dcfg.rot_schedule, dcfg.num_train_steps, dcfg.beta_start, dcfg.beta_end
     )
-    w = cfg.loss
     nrm = normalizer
 
     def init(key, example_batch):
@@ -160,26 +234,13 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
             noisy_keyposes=kp_noisy if use_kp else None,
             noisy_actions=ct_noisy if use_ct else None,
         )
-        metrics = {}
-        total = 0.0
-        for name, used, eps_pos, eps_rot, open_t in (
-            ("keypose", use_kp, kp_eps_pos, kp_eps_rot, kp_open),
-            ("action", use_ct, ct_eps_pos, ct_eps_rot, ct_open),
-        ):
-            if not used:
-                continue
-            l_pos = _l1(out[f"{name}_eps_pos"] - eps_pos)
-            l_rot = _l1(out[f"{name}_eps_rot"] - eps_rot)
-            l_open = _l1(jax.nn.sigmoid(out[f"{name}_open_logit"]) - open_t)
-            metrics.update({f"{name}_pos": l_pos, f"{name}_rot": l_rot, f"{name}_open": l_open})
-            total = total + w.w_pos * l_pos + w.w_rot * l_rot + w.w_open * l_open
+        targets = dict(
+            keypose_eps_pos=kp_eps_pos, keypose_eps_rot=kp_eps_rot, keypose_open=kp_open,
+            action_eps_pos=ct_eps_pos, action_eps_rot=ct_eps_rot, action_open=ct_open,
+        )  # fmt: skip
         if use_pf:
-            target = normalize.normalize_positions(nrm, batch["pointflow"])
-            l_pf = jnp.mean(jnp.abs(out["pointflow"] - target))
-            metrics["pointflow"] = l_pf
-            total = total + w.w_pointflow * l_pf
-        metrics["loss"] = total
-        return total, metrics
+            targets["pointflow"] = normalize.normalize_positions(nrm, batch["pointflow"])
+        return loss_terms(cfg, out, targets)
 
     def sample(params, obs, key, *, sampler=None, steps=None, eta=0.0):
         """Samples actions (and interfaces) for a batch of observations."""
@@ -211,10 +272,10 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
             aux = {}
             if use_kp:
                 eps += [out["keypose_eps_pos"], out["keypose_eps_rot"]]
-                aux["keypose_open"] = out["keypose_open_logit"]
+                aux["keypose_open"] = out["keypose_open"]
             if use_ct:
                 eps += [out["action_eps_pos"], out["action_eps_rot"]]
-                aux["action_open"] = out["action_open_logit"]
+                aux["action_open"] = out["action_open"]
             if use_pf:
                 aux["pointflow"] = out["pointflow"]
             return tuple(eps), aux
@@ -233,12 +294,12 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
         )
         x0 = list(x0)
 
-        def to_pose(pos, rot, open_logit):
+        def to_pose(pos, rot, open_raw):
             return jnp.concatenate(
                 [
                     normalize.unnormalize_positions(nrm, pos),
                     geometry.quat_normalize(rot),
-                    jax.nn.sigmoid(open_logit)[..., None],
+                    open_value(cfg, open_raw)[..., None],
                 ],
                 axis=-1,
             )
@@ -326,6 +387,8 @@ def load_policy_spec(directory: str):
     except json.JSONDecodeError as e:
         raise ValueError(f"corrupt JSON in {directory}: {e}") from e
     base = presets.model_config(cfg_dict.get("preset", "paper"), cfg_dict.get("variant", "ppi"))
+    # A config without these keys describes the compact form of the denoiser.
+    base.update({k: v for k, v in presets.COMPACT_FORM.items() if k not in cfg_dict})
     base.update(cfg_dict)
     return base, nrm
 

@@ -6,10 +6,15 @@ policy and the trainer read. Presets:
 - ``paper``: the authors' simulation sizes (REFERENCE.md section 2): width 288,
   6144 cloud points with 384-d features, PointNet++ 3072/0.04/32 then
   1024/0.08/64, 200 query points, 2 cross layers, 4 layers per stage, 2 per
-  head. 9 heads of 32 instead of 8 of 36 so cuDNN fused attention applies.
+  head, and the authors' layer forms, head structure and loss (section 2c;
+  ``experiments.parity`` checks them against their code). 9 heads of 32
+  instead of 8 of 36 so cuDNN fused attention applies (a deviation of speed
+  only: the parity check runs 8 of 36).
 - ``simple``: Simple PPI: 512 scene points, 64 scene tokens, 50 query
   points, half the layers, DDIM 5.
-- ``cpu``: a small model that trains in minutes on 2 CPU cores.
+- ``cpu``: a small model that trains in minutes on 2 CPU cores; the same layer
+  forms, heads and loss as ``paper``, with the few tuned choices listed in
+  ``model_config`` (each with its reason).
 
 Variants (the paper's ablation table, one model code path):
 ``ppi`` (pointflow -> keypose -> continuous), ``continuous``, ``keyframe``,
@@ -32,6 +37,39 @@ VARIANTS = {
 }
 PRESETS = ("paper", "simple", "cpu")
 MLP_ACTIVATIONS = ("gelu", "relu")  # model.mlp_activation
+# The choices of the keys below; the first of each is the authors' form.
+CHOICES = {
+    "ffn_residual": ("modulated", "raw"),
+    "arm_modules": ("separate", "shared"),
+    "pointflow_cross": ("separate", "shared"),
+    "pointflow_output": ("absolute", "offset"),
+    "open_head": ("regress", "sigmoid"),
+    "loss_reduction": ("joint", "separate"),
+    "sa_frame": ("box", "metres"),
+}
+
+
+# The compact form of the denoiser: one pose-head stack and one language layer for both
+# arms (with a learned arm embedding), pointflow tokens through the action tokens' cloud
+# layers and an MLP head predicting offsets, AdaLN on queries, keys and values, the FFN's
+# residual from the raw input, a sigmoid openness head, separate loss means for keyposes
+# and continuous actions, radii in metres. About 7.7 M parameters fewer than the authors'
+# form at paper size. Model configs that lack these keys (``policy.load_policy_spec``)
+# describe this form; set them on a config to train it.
+COMPACT_FORM = dict(
+    adaln_kv=True,
+    ffn_residual="raw",
+    arm_modules="shared",
+    lang_first=False,
+    pointflow_cross="shared",
+    pointflow_head_layers=0,
+    pointflow_output="offset",
+    proprio_cond_mlp=False,
+    open_head="sigmoid",
+    sinusoid_shift=0,
+    loss_reduction="separate",
+    sa_frame="metres",
+)
 
 
 def _base() -> ml_collections.ConfigDict:
@@ -59,8 +97,43 @@ def _base() -> ml_collections.ConfigDict:
     # in the compute dtype. Same forward pass.
     c.sa_gather_grad = "float32"
     # Activation of the token-encoder and output-head MLPs ("gelu" | "relu"); the attention
-    # blocks' feed-forward and PointNet++ keep ReLU. ReLU heads can die (model.MLP).
-    c.mlp_activation = "gelu"
+    # blocks' feed-forward and PointNet++ keep ReLU. The authors use ReLU.
+    c.mlp_activation = "relu"
+    # ---- The authors' forms (REFERENCE.md section 2c), each alternative kept for ablations.
+    # Self-attention keys/values: the raw tokens (False, authors) or AdaLN-modulated too.
+    c.adaln_kv = False
+    # FFN: "modulated" LN(a + FFN(a)) with a = AdaLN(x) (authors) | "raw" LN(x + FFN(a)).
+    c.ffn_residual = "modulated"
+    # "separate": a language layer, position and rotation head stacks, output and openness
+    # MLPs per arm (authors) | "shared": one of each for both arms plus an arm embedding.
+    c.arm_modules = "separate"
+    # Language cross-attention before (authors) or after the cloud cross-attention.
+    c.lang_first = True
+    # Pointflow tokens cross-attend the cloud through layers of their own ("separate",
+    # authors) or through the action tokens' layers ("shared").
+    c.pointflow_cross = "separate"
+    # Self-attention layers of the pointflow head over [pointflow ; scene] (authors 2; 0:
+    # the MLP reads the stage's pointflow tokens directly).
+    c.pointflow_head_layers = 2
+    # Pointflow head output: "absolute" normalised positions (authors) | "offset" from the
+    # query point.
+    c.pointflow_output = "absolute"
+    # A second proprio MLP before the proprio embedding joins the step embedding (the
+    # authors' curr_gripper_emb).
+    c.proprio_cond_mlp = True
+    # Openness: "regress" the raw output against 2*open-1 with L1 (authors) | "sigmoid":
+    # L1 between sigmoid(logit) and open.
+    c.open_head = "regress"
+    # Sinusoidal frequencies 10000^(-k / (D/2 - shift)): 1 is the authors', 0 the original.
+    c.sinusoid_shift = 1
+    # "joint": per arm one L1 mean over the K keypose and H continuous tokens (authors) |
+    # "separate": a mean over each group, summed (weighs keyposes H/K times more).
+    c.loss_reduction = "joint"
+    # PointNet++ radii (and its FPS) in per-axis units of a box of half-extents sa_box_half
+    # metres ("box", the authors' per-axis min-max frame: 0.04 is 3.2/2.2/1.8 cm in x/y/z)
+    # or in metres ("metres"). Their ball query's padding bug is not reproduced.
+    c.sa_frame = "box"
+    c.sa_box_half = (0.8, 0.55, 0.45)
     c.remat = False
     # Layers of an attention stack per iteration of its nn.scan: 1 keeps one while loop of
     # num_layers iterations; 0 (or >= num_layers) unrolls the stack into straight-line code
@@ -116,6 +189,7 @@ def model_config(preset: str = "paper", variant: str = "ppi") -> ml_collections.
         c.num_cross_layers = 1
         c.num_stage_layers = 2
         c.num_head_layers = 1
+        c.pointflow_head_layers = 1
         c.diffusion.sampler = "ddim"
         c.diffusion.num_inference_steps = 5
     elif preset == "cpu":
@@ -134,6 +208,13 @@ def model_config(preset: str = "paper", variant: str = "ppi") -> ml_collections.
         c.num_cross_layers = 1
         c.num_stage_layers = 1
         c.num_head_layers = 1
+        c.pointflow_head_layers = 1
+        # Tuned for 2 CPU cores (the authors' choice in brackets):
+        # GELU [ReLU]: with ReLU the pointflow head's hidden layer died within ~100 steps at
+        # this preset's learning rate 1e-3 (model.MLP).
+        c.mlp_activation = "gelu"
+        # metres [box]: radii of 6 and 12 cm fit the 256-512-point clouds of this preset.
+        c.sa_frame = "metres"
         c.diffusion.num_train_steps = 100
         c.diffusion.sampler = "ddim"
         c.diffusion.num_inference_steps = 10
@@ -156,6 +237,17 @@ def validate(cfg) -> None:
     """Raises ValueError naming the field when a model config is inconsistent."""
     if cfg.variant not in VARIANTS:
         raise ValueError(f"model.variant={cfg.variant!r}; valid: {tuple(VARIANTS)}")
+    for key, valid in CHOICES.items():
+        if key in cfg and cfg[key] not in valid:
+            raise ValueError(f"model.{key}={cfg[key]!r}; valid: {valid}")
+    if cfg.get("sinusoid_shift", 0) not in (0, 1):
+        raise ValueError(f"model.sinusoid_shift={cfg.sinusoid_shift!r}; valid: 0, 1")
+    if int(cfg.get("pointflow_head_layers", 0)) < 0:
+        raise ValueError(f"model.pointflow_head_layers={cfg.pointflow_head_layers} must be >= 0")
+    if cfg.get("sa_frame", "metres") == "box":
+        half = tuple(cfg.get("sa_box_half", ()))
+        if len(half) != 3 or not all(float(h) > 0 for h in half):
+            raise ValueError(f"model.sa_box_half={half!r} must be three positive half-extents")
     if cfg.get("mlp_activation", "gelu") not in MLP_ACTIVATIONS:
         raise ValueError(f"model.mlp_activation={cfg.mlp_activation!r}; valid: {MLP_ACTIVATIONS}")
     if cfg.get("sa_gather_grad", "float32") not in GATHER_GRADS:

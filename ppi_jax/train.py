@@ -42,7 +42,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from ppi_jax import augment, checkpoint, data, presets
+from ppi_jax import augment, checkpoint, data, labels, presets
 from ppi_jax import policy as policy_lib
 
 TRAIN_SECTIONS = ("seed", "model", "data", "train")
@@ -66,6 +66,9 @@ def default_config() -> ml_collections.ConfigDict:
             val_fraction=0.2,  # of the episodes, held out for the validation loss
             cooldown=10,  # keyframe stop cooldown (PPI: 10)
             pad_to=10,  # keyframes per episode after padding
+            # How the extra frames are placed: "linspace" over the non-keyframe steps (the
+            # authors' rule) or "bisect" (split the largest gaps; labels.pad_keyframes).
+            keyframe_padding="linspace",
             vel_threshold=0.1,  # joint speed below which an arm counts as stopped
             arm_joints=7,  # arm joints per arm in joint_vel (the rest are fingers)
             normalizer="data",  # "data": fit to the training episodes; "crop": env crop box
@@ -172,6 +175,8 @@ def validate_config(config, num_devices: int | None = None) -> None:
     _number(d.arm_joints, "data.arm_joints", integer=True, lo=1)
     _number(d.prefetch, "data.prefetch", integer=True, lo=1)
     data.input_crop(d)  # raises for a malformed box
+    if d.keyframe_padding not in labels.PADDINGS:
+        raise ValueError(f"data.keyframe_padding={d.keyframe_padding!r}; valid: {labels.PADDINGS}")
     if d.normalizer not in data.NORMALIZER_MODES:
         raise ValueError(f"config.data.normalizer={d.normalizer!r}; valid {data.NORMALIZER_MODES}")
     for name in ("batch_size", "num_steps", "log_every", "checkpoint_every"):
