@@ -52,7 +52,7 @@ def sinusoidal_embedding(
     if shift not in (0, 1) or dim // 2 - shift < 1:
         raise ValueError(f"sinusoidal embedding shift must be 0 or 1 below dim/2, got {shift!r}")
     half = dim // 2
-    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / (half - shift))
+    freqs = jnp.exp(jnp.arange(half, dtype=jnp.float32) * (-math.log(max_period) / (half - shift)))
     angles = jnp.asarray(x, jnp.float32)[..., None] * freqs
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 

@@ -63,16 +63,33 @@ def test_adjacent_last_keyframes_drop_the_earlier():
     np.testing.assert_array_equal(labels.keyframe_indices(vel, op, pad_to=0), [19])
 
 
-def test_padding_splits_largest_gaps_to_reach_ten():
+def test_bisect_padding_splits_largest_gaps_to_reach_ten():
     vel, op = _episode(100, moving=[(0, 0, 100), (1, 0, 100)], opens=[(0, 50, 0.0)])
-    kf = labels.keyframe_indices(vel, op, pad_to=10)
+    kf = labels.keyframe_indices(vel, op, pad_to=10, padding="bisect")
     assert len(kf) == 10 and len(set(kf.tolist())) == 10
     assert {50, 99} <= set(kf.tolist())
     assert np.all(np.diff(kf) > 0) and kf[0] >= 1
     gaps = np.diff(np.concatenate([[0], kf]))
     assert gaps.max() <= 2 * gaps.min() + 1  # evenly spread
     # Too short to pad fully: every step from 1 becomes a keyframe, no duplicates.
-    np.testing.assert_array_equal(labels.pad_keyframes(np.array([4]), 5, 10), [1, 2, 3, 4])
+    np.testing.assert_array_equal(
+        labels.pad_keyframes(np.array([4]), 5, 10, "bisect"), [1, 2, 3, 4]
+    )
+
+
+def test_linspace_padding_is_the_authors_rule_with_known_values():
+    # Keyframes 50 and 99 of 100 steps; the 98 other steps (0..98 without 50) get
+    # indices linspace(0, 97, 8) -> 0, 13, 27, 41, 55, 69, 83, 97 (truncated), i.e. steps
+    # 0, 13, 27, 41, 56, 70, 84, 98 (those past 50 shift by one).
+    vel, op = _episode(100, moving=[(0, 0, 100), (1, 0, 100)], opens=[(0, 50, 0.0)])
+    kf = labels.keyframe_indices(vel, op, pad_to=10)  # "linspace" is the default
+    np.testing.assert_array_equal(kf, [0, 13, 27, 41, 50, 56, 70, 84, 98, 99])
+    # Step 0 is one of the padded frames but never a "next" keyframe of any step.
+    assert labels.next_keyframes(kf, 100, 4)[0].tolist() == [13, 27, 41, 50]
+    # Fewer non-keyframe steps than frames to add: repeats collapse, no duplicates.
+    np.testing.assert_array_equal(labels.pad_keyframes(np.array([4]), 5, 10), [0, 1, 2, 3, 4])
+    with pytest.raises(ValueError, match="padding"):
+        labels.pad_keyframes(np.array([4]), 5, 10, "middle")
 
 
 def test_next_keyframes_pad_with_last_and_with_t():

@@ -50,12 +50,16 @@ def _np_rotary(x, pos):
     return out
 
 
-def _np_attention(p, query, context, qpos, kpos, cond, mask, num_heads):
-    """Explicit softmax(q k^T / sqrt(d)) v path of RelativeAttention, float64."""
+def _np_attention(p, query, context, qpos, kpos, cond, mask, num_heads, adaln_kv=False):
+    """Explicit softmax(q k^T / sqrt(d)) v path of RelativeAttention, float64.
+
+    Self-attention (context None) takes keys and values from the raw query tokens, or
+    from the AdaLN-modulated ones with ``adaln_kv``.
+    """
     p = jax.tree.map(lambda a: np.asarray(a, np.float64), p)
     h = _np_adaln(query, cond, p["adaln"]) if cond is not None else query
     if context is None:
-        context, kpos = h, qpos
+        context, kpos = (h if adaln_kv else query), qpos
     q, k, v = (
         _np_dense(h, p["q_proj"]),
         _np_dense(context, p["k_proj"]),
@@ -138,6 +142,19 @@ def test_sinusoidal_embedding_known_values_and_relative_dot():
     assert layers.sinusoidal_embedding(jnp.zeros((2, 3), jnp.int32), 6).shape == (2, 3, 6)
 
 
+def test_sinusoidal_embedding_shift_one_ends_at_the_slowest_period():
+    # shift=1 (the authors'): f_k = 10000^(-k / (h - 1)), so the last frequency is 1e-4.
+    x = jnp.array([2.0, 1000.0])
+    emb = np.asarray(layers.sinusoidal_embedding(x, 8, shift=1))
+    freqs = 10000.0 ** (-np.arange(4) / 3)
+    expected = np.concatenate([np.sin(np.asarray(x)[:, None] * freqs),
+                               np.cos(np.asarray(x)[:, None] * freqs)], -1)  # fmt: skip
+    np.testing.assert_allclose(emb, expected, atol=2e-4)
+    np.testing.assert_allclose(emb[1, 3], np.sin(0.1), atol=1e-6)
+    with pytest.raises(ValueError, match="shift"):
+        layers.sinusoidal_embedding(x, 8, shift=2)
+
+
 @pytest.mark.parametrize("dim", [0, 1, 7])
 def test_sinusoidal_embedding_bad_dim_raises(dim):
     with pytest.raises(ValueError, match="even"):
@@ -170,19 +187,25 @@ def test_adaln_bad_shapes_raise():
         _abstract_init(module, jnp.zeros((B, LQ, D)), jnp.zeros((B + 1, 4)))
 
 
+@pytest.mark.parametrize("residual", ["modulated", "raw"])
 @pytest.mark.parametrize("with_cond", [True, False])
-def test_feedforward_matches_numpy(with_cond):
+def test_feedforward_matches_numpy(with_cond, residual):
     x = _inputs()
     cond = x["cond"] if with_cond else None
-    module = layers.FeedForward(D, hidden=20)
+    module = layers.FeedForward(D, hidden=20, residual=residual)
     variables = _random_variables(module, x["query"], cond)
     p = jax.tree.map(lambda a: np.asarray(a, np.float64), variables["params"])
     assert ("adaln" in p) == with_cond
     h = _np_adaln(x["query"], cond, p["adaln"]) if with_cond else x["query"]
     ff = _np_dense(np.maximum(_np_dense(h, p["dense_in"]), 0), p["dense_out"])
-    expected = _np_layernorm(x["query"] + ff, p["norm"])
+    # "modulated" (the authors'): LN(a + FFN(a)), a = AdaLN(x); "raw": LN(x + FFN(a)).
+    skip = h if residual == "modulated" else x["query"]
+    expected = _np_layernorm(skip + ff, p["norm"])
     got = jax.jit(module.apply)(variables, x["query"], cond)
     np.testing.assert_allclose(np.asarray(got), expected, atol=1e-4)
+    if with_cond:  # the two forms differ once AdaLN is not the identity
+        other = _np_layernorm((x["query"] if residual == "modulated" else h) + ff, p["norm"])
+        assert np.max(np.abs(other - expected)) > 1e-2
 
 
 # ---------------------------------------------------------------- relative attention
@@ -231,6 +254,11 @@ def test_self_attention_matches_numpy(attention):
     args = (x["query"], None, x["query_pos"], None, x["cond"], mask)
     expected, _ = _np_attention(variables["params"], *args, num_heads=H)
     np.testing.assert_allclose(np.asarray(apply(variables, *args)), expected, atol=1e-4)
+    # adaln_kv=True: keys and values from the modulated tokens too; a different layer.
+    modulated = layers.RelativeAttention(D, H, adaln_kv=True).apply(variables, *args)
+    expected_kv, _ = _np_attention(variables["params"], *args, num_heads=H, adaln_kv=True)
+    np.testing.assert_allclose(np.asarray(modulated), expected_kv, atol=1e-4)
+    assert np.max(np.abs(expected_kv - expected)) > 1e-2
 
 
 def test_rotary_attention_invariant_to_common_translation(attention):
@@ -342,6 +370,30 @@ def test_one_key_attention_compiles_to_the_value_and_output_projections():
     dots = lambda c: apply.lower(c).compile().as_text().count(" dot(")
     assert dots(x["context"][:, :1]) == 2
     assert dots(x["context"]) >= 5
+
+
+def test_token_attention_equals_attention_to_one_token_with_any_query_weights():
+    # One context token: every softmax weight is 1, so RelativeAttention's output does not
+    # depend on its query/key projections, AdaLN or positions, and TokenAttention (value,
+    # output, norm only) gives the same with the same three.
+    x = _inputs(11)
+    token = x["context"][:, :1]
+    full = layers.RelativeAttention(D, H)
+    variables = _random_variables(full, x["query"], token, None, None, x["cond"])
+    p = variables["params"]
+    small = {"params": {k: p[k] for k in ("v_proj", "out_proj", "norm")}}
+    tok = layers.TokenAttention(D)
+    got = tok.apply(small, x["query"], tok.apply(small, token, method="project_context"))
+    expected = full.apply(variables, x["query"], token, cond=x["cond"])
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-5)
+    other = _randomise(variables, seed=5)  # new q, k and AdaLN; same v, out, norm
+    other["params"].update({k: p[k] for k in ("v_proj", "out_proj", "norm")})
+    np.testing.assert_allclose(
+        np.asarray(full.apply(other, x["query"], token, cond=x["cond"])), np.asarray(got),
+        atol=1e-5,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="one context token"):
+        tok.apply(small, x["context"][:, :2], method="project_context")
 
 
 def test_attention_without_adaln_ignores_cond():

@@ -69,7 +69,7 @@ def test_continuous_tokens_do_not_affect_keyposes_or_pointflow(full, denoise):
     t = jnp.array([3, 40])
     a = denoise(params, batch, kp, ct, t)
     b = denoise(params, batch, kp, ct + 5.0 * jax.random.normal(jax.random.PRNGKey(3), ct.shape), t)
-    for name in ("keypose_eps_pos", "keypose_eps_rot", "keypose_open_logit", "pointflow"):
+    for name in ("keypose_eps_pos", "keypose_eps_rot", "keypose_open", "pointflow"):
         np.testing.assert_allclose(a[name], b[name], atol=1e-6, err_msg=name)
     # ... while the continuous outputs do change (the test can fail).
     assert float(jnp.max(jnp.abs(a["action_eps_pos"] - b["action_eps_pos"]))) > 1e-3
@@ -114,11 +114,13 @@ def test_continuous_loss_has_no_gradient_into_interface_stages(full):
 
     g, gk = loss_gradients(params)
     g, gk = g["params"], gk["params"]
-    for name in ("pointflow_stage", "keypose_stage", "pointflow_head", "query_mlp"):
+    for name in ("pointflow_stage", "keypose_stage", "pointflow_head", "pointflow_head_stack",
+                 "pointflow_cross_0", "query_mlp", "open_keypose"):  # fmt: skip
         norm = optax.tree.norm(g[name])
         assert float(norm) == 0.0, f"continuous loss leaks gradient into {name}: {norm}"
     # Shared parts do receive gradient from the continuous loss.
-    for name in ("continuous_stage", "pose_heads", "traj_encoder", "cloud_cross_0"):
+    for name in ("continuous_stage", "pose_heads", "traj_encoder", "cloud_cross_0",
+                 "lang_cross_0", "open_continuous", "proprio_cond_mlp"):  # fmt: skip
         assert float(optax.tree.norm(g[name])) > 0.0, name
     # The keypose loss trains the keypose and pointflow stages (the check is not vacuous).
     assert float(optax.tree.norm(gk["keypose_stage"])) > 0.0
@@ -271,8 +273,11 @@ def test_bad_configs_raise():
         presets.validate(c)
 
 
-def test_paper_preset_parameter_count_is_close_to_the_authors():
-    """The authors' denoiser has 26.2M parameters (REFERENCE.md 2b); same shapes here."""
+def test_paper_preset_parameter_count_is_the_authors_live_count():
+    """The authors' model: 805,728 encoder parameters and 23,513,502 denoiser parameters
+    that can reach an output (their 26,177,790 less 2,331,360 in modules that never run
+    and 332,928 in the language layers' query/key projections, inert with one token;
+    ``python -m experiments.parity`` counts them in their code)."""
     cfg = presets.model_config("paper")
     cfg.num_points = 64
     cfg.sa_levels = [dict(lvl) for lvl in cfg.sa_levels]
@@ -285,7 +290,7 @@ def test_paper_preset_parameter_count_is_close_to_the_authors():
     shapes = jax.eval_shape(pol.init, jax.random.PRNGKey(0), batch)
     n = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(shapes))
     # Parameter count does not depend on the number of points or tokens.
-    assert 10e6 < n < 40e6, n
+    assert n == 805_728 + 23_513_502, n
     assert isinstance(pol.module, PPIDenoiser)
 
 
