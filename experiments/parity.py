@@ -741,26 +741,57 @@ def run(authors: str, seed: int = 0, num_points=6144, num_scene=1024, num_query=
     )
 
 
+def format_report(report: dict) -> str:
+    """The whole report as Markdown: the table, its notes, parameter counts, provenance."""
+    c = report["parameters"]
+    sizes = report["sizes"]
+    lines = [
+        format_table(report["rows"]),
+        "",
+        *(f"- {r['name']}: {r['note']}" for r in report["rows"] if r["note"]),
+        "",
+        "| parameters | authors | ppi-jax |",
+        "|---|---|---|",
+        f"| denoiser, all | {c['authors_denoiser_total']:,} | {c['ours_denoiser']:,} |",
+        f"| of which never run (dead modules) | {c['authors_denoiser_dead']:,} | 0 |",
+        f"| of which inert (language q/k) | {c['authors_denoiser_inert']:,} | 0 |",
+        f"| denoiser, can reach an output | {c['authors_denoiser_live']:,} | "
+        f"{c['ours_denoiser']:,} |",
+        f"| encoders | | {c['ours_encoders']:,} |",
+        f"| total | | {c['ours_total']:,} |",
+        "",
+        f"{'PASS' if report['passed'] else 'FAIL'} at relative tolerance {report['tolerance']:g}. "
+        f"Sizes: {sizes['points']} cloud points, {sizes['scene_tokens']} scene tokens, "
+        f"{sizes['query']} query points, width {sizes['width']}, {sizes['heads']} heads, "
+        f"{sizes['keyposes']} keyposes, horizon {sizes['horizon']}. Machine: {report['machine']}; "
+        f"jax {report['versions']['jax']}, torch {report['versions']['torch']}; "
+        f"{report['seconds']} s. Command: `{report.get('command', '')}`.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--authors", required=True, help="checkout of OpenRobotLab/PPI")
     parser.add_argument("--json", default="", help="write the report here")
+    parser.add_argument("--markdown", default="", help="write the report as Markdown here")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--num_points", type=int, default=6144)
     parser.add_argument("--num_scene", type=int, default=1024)
     parser.add_argument("--num_query", type=int, default=200)
     args = parser.parse_args(argv)
     report = run(args.authors, args.seed, args.num_points, args.num_scene, args.num_query)
-    print(format_table(report["rows"]))
-    for r in report["rows"]:
-        if r["note"]:
-            print(f"- {r['name']}: {r['note']}")
-    print(json.dumps(report["parameters"], indent=1))
-    print("PASS" if report["passed"] else "FAIL", f"(relative tolerance {TOLERANCE:g})")
-    if args.json:
-        os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=1)
+    flags = [
+        f"--{k}={v}" for k, v in vars(args).items() if k not in ("authors", "json", "markdown")
+    ]
+    report["command"] = "python -m experiments.parity --authors PATH " + " ".join(flags)
+    text = format_report(report)
+    print(text)
+    for path, content in ((args.json, json.dumps(report, indent=1)), (args.markdown, text)):
+        if path:
+            os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+            with open(path, "w") as f:
+                f.write(content)
     return 0 if report["passed"] else 1
 
 

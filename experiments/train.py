@@ -18,11 +18,13 @@ a message naming them.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
 
 import ml_collections
+import numpy as np
 from absl import app, flags, logging
 from ml_collections import config_flags
 
@@ -61,6 +63,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
         )
     for name in ("num_episodes", "replan_every"):
         _positive_int(e[name], f"eval.{name}")
+    epochs = config.train_epochs
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 0:
+        raise ValueError(f"config.train_epochs must be an int >= 0, got {epochs!r}")
     if e.replan_every >= config.model.horizon:
         raise ValueError(
             f"config.eval.replan_every={e.replan_every} must be < model.horizon="
@@ -94,6 +99,30 @@ def committed_episodes(path: str) -> int:
     if not os.path.isfile(os.path.join(path, "zarr.json")):
         return 0
     return int(zarr.open_group(path, mode="r").attrs.get("num_episodes", 0))
+
+
+def with_epoch_budget(config):
+    """``config`` with ``train.num_steps`` set from ``train_epochs`` (unchanged when 0).
+
+    Steps = ceil(train_epochs * training-split frames / batch size), from the store's
+    episode ends and the trainer's own split (``data.split_episodes``), so the same
+    store and config always give the same number (and a resumed run matches).
+    """
+    if not config.train_epochs:
+        return config
+    import zarr
+
+    from ppi_jax import data
+
+    ends = np.asarray(zarr.open_group(config.data.path, mode="r")["meta/episode_ends"][:])
+    lengths = np.diff(np.concatenate([[0], ends]))
+    train_eps, _ = data.split_episodes(len(ends), config.data.val_fraction, int(config.seed))
+    frames = int(lengths[train_eps].sum())
+    steps = math.ceil(config.train_epochs * frames / config.train.batch_size)
+    out = ml_collections.ConfigDict(config.to_dict())
+    out.train.num_steps = steps
+    out.lock()
+    return out
 
 
 def ensure_demos(config, env=None, log=print) -> None:
@@ -234,6 +263,9 @@ def run(config, workdir: str, *, do_eval: bool = True, env=None, log=print) -> d
     validate(config)
     start = time.perf_counter()
     ensure_demos(config, env=env, log=log)
+    if config.train_epochs:
+        config = with_epoch_budget(config)
+        log(f"{config.train_epochs} epochs of the training split: {config.train.num_steps} steps")
     t_demos = time.perf_counter()
     evaluate_fn = success_evaluator(config, env) if config.train.eval_every else None
     summary = train.train_and_evaluate(config, workdir, evaluate=evaluate_fn)

@@ -160,7 +160,10 @@ def _base() -> ml_collections.ConfigDict:
             beta_end=0.02,
             sampler="ddpm",
             num_inference_steps=20,
-            clip_sample=0.0,  # 0 disables clipping of the predicted x0
+            # The predicted x0 is clipped to [-clip, clip] (0: no clipping); 1 is diffusers'
+            # default and so the authors' (their targets lie in [-1, 1] after min-max
+            # normalisation); it removes rare divergent samples here too.
+            clip_sample=1.0,
             # Denoising steps per iteration of the sampler's loop (diffusion.sample's
             # unroll; 0 = all: no loop, for few steps such as DDIM 5).
             sample_unroll=1,

@@ -1,7 +1,8 @@
 """PPI training configs: ``get_config("TASK,PRESET,VARIANT")``.
 
 The argument is a comma-separated list of a task (``envs_mjx.ALL_TASKS``), a
-model preset (``cpu``, ``simple``, ``paper``) and an ablation variant (``ppi``,
+model preset (``cpu``, ``simple``, ``paper``, or ``paper_long``: the ``paper``
+model with the authors' training budget) and an ablation variant (``ppi``,
 ``continuous``, ``keyframe``, ``continuous_on_keypose``,
 ``continuous_on_pointflow``), in any order; missing parts default to
 ``lift_ball``, ``paper`` and ``ppi``. No argument at all is the CPU demo
@@ -40,6 +41,16 @@ from ppi_jax import presets, train
 
 DEFAULT_ARG = "lift_ball,cpu"
 DEFAULT_TASK, DEFAULT_PRESET, DEFAULT_VARIANT = "lift_ball", "paper", "ppi"
+# Training presets beyond the model presets: name -> the model preset it trains.
+TRAINING_PRESETS = {"paper_long": "paper"}
+
+# The authors' per-task settings (their scripts/training and scripts/inference):
+# training epochs, batch size, and env steps executed per predicted chunk (query_freq).
+AUTHORS_EPOCHS = dict(push_box=1000, lift_ball=1000, lift_tray=1000, put_item_in_drawer=500,
+                      sweep_to_dustpan=500, handover_item_easy=500, pick_laptop=500)  # fmt: skip
+AUTHORS_BATCH = dict(sweep_to_dustpan=128, lift_tray=16)  # 64 for the others
+AUTHORS_REPLAN = dict(push_box=10, lift_ball=5, lift_tray=10, put_item_in_drawer=20,
+                      sweep_to_dustpan=25, handover_item_easy=20, pick_laptop=15)  # fmt: skip
 
 
 def known_tasks() -> tuple[str, ...]:
@@ -57,14 +68,14 @@ def parse_arg(arg: str | None) -> tuple[str, str, str]:
     for token in (t.strip() for t in arg.split(",")):
         if token in tasks:
             kind = "task"
-        elif token in presets.PRESETS:
+        elif token in presets.PRESETS or token in TRAINING_PRESETS:
             kind = "preset"
         elif token in presets.VARIANTS:
             kind = "variant"
         else:
             raise ValueError(
                 f"config argument {arg!r}: unknown part {token!r}; tasks {tasks}, presets "
-                f"{presets.PRESETS}, variants {tuple(presets.VARIANTS)}"
+                f"{presets.PRESETS + tuple(TRAINING_PRESETS)}, variants {tuple(presets.VARIANTS)}"
             )
         if kind in seen:
             raise ValueError(f"config argument {arg!r} names two {kind}s: {seen[kind]}, {token}")
@@ -107,12 +118,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     task, preset, variant = parse_arg(arg)
     c = train.default_config()
     c.task = task
-    c.model = cpu_model(variant) if preset == "cpu" else presets.model_config(preset, variant)
+    model_preset = TRAINING_PRESETS.get(preset, preset)
+    c.model = cpu_model(variant) if preset == "cpu" else presets.model_config(model_preset, variant)
     c.model.feature_dim = 3  # colours
-    # Targets lie in [-1, 1] after normalisation (the normaliser is fitted to
-    # them): clipping the x0 estimates removes rare divergent samples (seen as
-    # metre-sized outliers without it).
-    c.model.diffusion.clip_sample = 1.0
     num_points = int(c.model.num_points)
     c.data.path = f"data/{task}.zarr" if num_points <= 2048 else f"data/{task}_{num_points}.zarr"
     c.demos = ml_collections.ConfigDict(
@@ -148,6 +156,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # ~8 % of them instead of ~2 %).
         c.data.crop_lo = (0.12, -0.60, TABLE_TOP_Z + 0.01)
         c.data.crop_hi = (0.92, 0.60, 1.50)
+    # > 0: experiments.train sets train.num_steps to this many passes over the training
+    # split once the store exists (rounded up); 0 keeps train.num_steps.
+    c.train_epochs = 0
     c.run_name = f"{task}_{preset}_{variant}"
     if preset == "cpu":
         c.demos.num_episodes = 64
@@ -174,5 +185,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     else:
         # Closed-loop success at every checkpoint: keeps a best_success checkpoint.
         c.train.update(num_steps=30_000, checkpoint_every=2_000, eval_every=2_000)
+        # The authors' replanning interval of the task (their inference scripts).
+        c.eval.replan_every = AUTHORS_REPLAN.get(task, 10)
+    if preset == "paper_long":
+        # The authors' budget: 500 or 1000 epochs at their batch size (about 125k-310k
+        # steps of their data); checkpoints and closed-loop checks every 10k steps.
+        c.train_epochs = AUTHORS_EPOCHS.get(task, 1000)
+        c.train.update(
+            batch_size=AUTHORS_BATCH.get(task, 64), checkpoint_every=10_000, eval_every=10_000
+        )
     c.lock()
     return c

@@ -148,6 +148,24 @@ def test_config_argument_and_overrides_are_checked():
         train_main.validate(c)
 
 
+def test_paper_long_trains_the_authors_epochs_of_the_training_split(tmp_path):
+    from ppi_jax import data
+
+    c = ppi.get_config("push_box,paper_long")
+    assert c.model.preset == "paper" and c.train_epochs == 1000 and c.train.batch_size == 64
+    assert c.eval.replan_every == 10 and ppi.get_config("lift_ball,paper").eval.replan_every == 5
+    assert ppi.get_config("lift_tray,paper_long").train.batch_size == 16
+    data.write_synthetic_store(str(tmp_path / "s.zarr"), num_episodes=5, episode_len=20)
+    c.data.path = str(tmp_path / "s.zarr")
+    c.data.val_fraction = 0.2  # one of the 5 episodes: 4 x 20 training frames
+    out = train_main.with_epoch_budget(c)
+    assert out.train.num_steps == -(-1000 * 80 // 64)  # ceil(1000 epochs * 80 frames / 64)
+    assert train_main.with_epoch_budget(ppi.get_config("lift_ball,cpu")).train.num_steps == 2400
+    c.train_epochs = -1
+    with pytest.raises(ValueError, match="train_epochs"):
+        train_main.validate(c)
+
+
 @pytest.mark.parametrize(
     "flag, message",
     [
