@@ -52,7 +52,14 @@ def sinusoidal_embedding(
     if shift not in (0, 1) or dim // 2 - shift < 1:
         raise ValueError(f"sinusoidal embedding shift must be 0 or 1 below dim/2, got {shift!r}")
     half = dim // 2
-    freqs = jnp.exp(jnp.arange(half, dtype=jnp.float32) * (-math.log(max_period) / (half - shift)))
+    k = jnp.arange(half, dtype=jnp.float32)
+    # Each source's expression for the exponent (they round differently in float32): the
+    # authors' for shift=1, the original one for shift=0.
+    freqs = (
+        jnp.exp(k * (-math.log(max_period) / (half - 1)))
+        if shift
+        else jnp.exp(-math.log(max_period) * k / half)
+    )
     angles = jnp.asarray(x, jnp.float32)[..., None] * freqs
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 

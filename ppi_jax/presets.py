@@ -216,8 +216,12 @@ def model_config(preset: str = "paper", variant: str = "ppi") -> ml_collections.
         # GELU [ReLU]: with ReLU the pointflow head's hidden layer died within ~100 steps at
         # this preset's learning rate 1e-3 (model.MLP).
         c.mlp_activation = "gelu"
-        # metres [box]: radii of 6 and 12 cm fit the 256-512-point clouds of this preset.
-        c.sa_frame = "metres"
+        # The compact form [the authors' form]: in the 2400-step CPU default run (lift_ball,
+        # 64 episodes) the authors' layer forms and heads reached lower validation loss but
+        # 22-34 % closed-loop success in four runs, the compact form 78 %, the compact
+        # layers with the authors' loss 56 % (docs/cpu_form_runs.json). Radii in metres
+        # [box]: 6 and 12 cm fit this preset's 256-512-point clouds.
+        c.update(COMPACT_FORM)
         c.diffusion.num_train_steps = 100
         c.diffusion.sampler = "ddim"
         c.diffusion.num_inference_steps = 10

@@ -179,6 +179,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             # 72/78/66/84/91/81 % (ppi_jax.augment; README "Training").
             proprio_noise=0.02,
         )
+        # Keyframes padded by bisecting the largest gaps [the authors' linspace]: the
+        # compact model's measured recipe (docs/cpu_form_runs.json).
+        c.data.keyframe_padding = "bisect"
         # 64 episodes (one batch; CPU rollout batches stay <= 64, README Known issues):
         # a 95 % interval of about +-12 points instead of +-16.
         c.eval.update(num_episodes=64, replan_every=8)

@@ -233,8 +233,10 @@ def test_sampler_projects_the_cloud_once_not_once_per_step(full):
         for lhs, rhs, inside in _dot_shapes(jaxpr.jaxpr)
         if lhs[-2:] == (cfg.num_points, cfg.width) and rhs == (cfg.width, cfg.width)
     ]
-    # cloud_mlp's second layer and the k and v projections of each cross layer, all outside.
-    assert len(cloud_proj) == 1 + 2 * cfg.num_cross_layers
+    # cloud_mlp's second layer and the k and v projections of each cross layer (those of the
+    # action tokens and, pointflow_cross="separate", the pointflow tokens'), all outside.
+    stacks = 2 if cfg.pointflow_cross == "separate" else 1
+    assert len(cloud_proj) == 1 + 2 * cfg.num_cross_layers * stacks
     assert not any(inside for _, inside in cloud_proj)
     assert any(inside for *_, inside in _dot_shapes(jaxpr.jaxpr))  # the loop has the denoiser
 
