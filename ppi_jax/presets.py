@@ -12,9 +12,9 @@ policy and the trainer read. Presets:
   only: the parity check runs 8 of 36).
 - ``simple``: Simple PPI: 512 scene points, 64 scene tokens, 50 query
   points, half the layers, DDIM 5.
-- ``cpu``: a small model that trains in minutes on 2 CPU cores; the same layer
-  forms, heads and loss as ``paper``, with the few tuned choices listed in
-  ``model_config`` (each with its reason).
+- ``cpu``: a small model that trains in minutes on 2 CPU cores, in the compact
+  form (``COMPACT_FORM``) with GELU MLPs: tuned choices listed in ``model_config``,
+  each with its reason (measured: docs/cpu_form_runs.json).
 
 Variants (the paper's ablation table, one model code path):
 ``ppi`` (pointflow -> keypose -> continuous), ``continuous``, ``keyframe``,
@@ -171,6 +171,10 @@ def _base() -> ml_collections.ConfigDict:
     )
     c.loss = ml_collections.ConfigDict(dict(w_pos=30.0, w_rot=10.0, w_open=30.0, w_pointflow=600.0))
     return c
+
+
+# The same keys in the authors' form (the ``paper`` and ``simple`` presets' values).
+AUTHORS_FORM = {key: _base()[key] for key in COMPACT_FORM}
 
 
 def model_config(preset: str = "paper", variant: str = "ppi") -> ml_collections.ConfigDict:

@@ -13,7 +13,10 @@ from ppi_jax.model import PPIDenoiser
 
 
 def tiny_config(variant="ppi"):
+    """The cpu preset shrunk further, in the authors' form (radii in metres)."""
     c = presets.model_config("cpu", variant)
+    c.update(presets.AUTHORS_FORM)
+    c.sa_frame = "metres"
     c.width = 24
     c.num_heads = 2
     c.ffn_hidden = 24

@@ -38,7 +38,7 @@ def _outputs_and_targets(k=4, h=50, b=2, nq=3):
 
 
 def test_joint_loss_takes_one_mean_over_keypose_and_continuous_tokens():
-    cfg = presets.model_config("cpu")  # open_head="regress", loss_reduction="joint"
+    cfg = presets.model_config("paper")  # open_head="regress", loss_reduction="joint"
     out, targets = _outputs_and_targets()
     loss, metrics = policy_lib.loss_terms(cfg, out, targets)
     # Per arm: the 4 keypose tokens of 54 have residual 1 -> mean 4/54; two arms; w_pos 30.
@@ -51,7 +51,7 @@ def test_joint_loss_takes_one_mean_over_keypose_and_continuous_tokens():
 
 
 def test_open_heads_regress_and_sigmoid():
-    cfg = presets.model_config("cpu")
+    cfg = presets.model_config("paper")
     raw = jnp.array([-3.0, -1.0, 0.0, 1.0, 3.0])
     np.testing.assert_allclose(policy_lib.open_value(cfg, raw), [0, 0, 0.5, 1, 1])
     cfg.open_head = "sigmoid"
@@ -144,6 +144,10 @@ def test_faithful_and_compact_forms_differ_only_by_their_config_keys():
                 presets.validate(bad)
     compact = tiny_config("ppi")
     compact.update(presets.COMPACT_FORM)
+    assert presets.model_config("cpu").to_dict() == dict(
+        presets.model_config("cpu").to_dict(), **presets.COMPACT_FORM
+    )  # the cpu preset is the compact form
+    assert all(presets.model_config("simple")[k] == v for k, v in presets.AUTHORS_FORM.items())
     batch = policy_lib.example_batch(cfg, 1, with_targets=False)
     trees = []
     for c in (cfg, compact):
