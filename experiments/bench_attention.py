@@ -38,21 +38,33 @@ def attention_calls(cfg) -> list[dict]:
     nq, k2, h2 = cfg.num_query, 2 * cfg.num_keyposes, 2 * cfg.horizon
     scene = cfg.sa_levels[-1]["num_centroids"]
     n_stage, n_head = cfg.num_stage_layers, cfg.num_head_layers
+    n_cross, n_pf_head = cfg.num_cross_layers, int(cfg.pointflow_head_layers)
+    stacks = 4 if cfg.arm_modules == "separate" else 2  # pose-head stacks per stage
     pf, kp, ct = nq + scene, k2 + nq + scene, h2 + k2 + nq + scene
-    calls = [
-        dict(name="cloud cross", lq=nq + k2 + h2, lk=cfg.num_points, count=cfg.num_cross_layers),
+    if cfg.pointflow_cross == "separate":
+        calls = [
+            dict(name="cloud cross, actions", lq=k2 + h2, lk=cfg.num_points, count=n_cross),
+            dict(name="cloud cross, pointflow", lq=nq, lk=cfg.num_points, count=n_cross),
+        ]
+    else:
+        calls = [dict(name="cloud cross", lq=nq + k2 + h2, lk=cfg.num_points, count=n_cross)]
+    calls += [
         dict(name="pointflow stage", lq=pf, lk=pf, count=n_stage),
         dict(name="keypose stage", lq=kp, lk=kp, count=n_stage),
         dict(name="continuous stage", lq=ct, lk=ct, count=n_stage),
     ]
+    if n_pf_head > 1:
+        calls.append(dict(name="pointflow head", lq=pf, lk=pf, count=n_pf_head - 1))
+    if n_pf_head > 0:  # its last layer: queries for the pointflow tokens only
+        calls.append(dict(name="pointflow head, last", lq=nq, lk=pf, count=1))
     if n_head > 1:  # every head layer but the last runs on the whole sequence
         calls += [
-            dict(name="keypose heads", lq=kp, lk=kp, count=2 * (n_head - 1)),
-            dict(name="continuous heads", lq=ct, lk=ct, count=2 * (n_head - 1)),
+            dict(name="keypose heads", lq=kp, lk=kp, count=stacks * (n_head - 1)),
+            dict(name="continuous heads", lq=ct, lk=ct, count=stacks * (n_head - 1)),
         ]
     calls += [  # the last head layer: queries for the arm tokens only
-        dict(name="keypose heads, last", lq=k2, lk=kp, count=2),
-        dict(name="continuous heads, last", lq=h2, lk=ct, count=2),
+        dict(name="keypose heads, last", lq=k2, lk=kp, count=stacks),
+        dict(name="continuous heads, last", lq=h2, lk=ct, count=stacks),
     ]
     return calls
 

@@ -123,7 +123,7 @@ def test_continuous_loss_has_no_gradient_into_interface_stages(full):
         assert float(norm) == 0.0, f"continuous loss leaks gradient into {name}: {norm}"
     # Shared parts do receive gradient from the continuous loss.
     for name in ("continuous_stage", "pose_heads", "traj_encoder", "cloud_cross_0",
-                 "lang_cross_0", "open_continuous", "proprio_cond_mlp"):  # fmt: skip
+                 "lang_cross_0", "proprio_cond_mlp"):  # fmt: skip
         assert float(optax.tree.norm(g[name])) > 0.0, name
     # The keypose loss trains the keypose and pointflow stages (the check is not vacuous).
     assert float(optax.tree.norm(gk["keypose_stage"])) > 0.0

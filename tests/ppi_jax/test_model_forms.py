@@ -147,7 +147,10 @@ def test_faithful_and_compact_forms_differ_only_by_their_config_keys():
     assert presets.model_config("cpu").to_dict() == dict(
         presets.model_config("cpu").to_dict(), **presets.COMPACT_FORM
     )  # the cpu preset is the compact form
-    assert all(presets.model_config("simple")[k] == v for k, v in presets.AUTHORS_FORM.items())
+    simple = presets.model_config("simple")  # half the layers: one pointflow-head layer
+    assert all(
+        simple[k] == v for k, v in presets.AUTHORS_FORM.items() if k != "pointflow_head_layers"
+    )
     batch = policy_lib.example_batch(cfg, 1, with_targets=False)
     trees = []
     for c in (cfg, compact):
