@@ -47,6 +47,7 @@ import types
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from experiments import parity_weights
@@ -567,8 +568,9 @@ def loss_rows(theirs: dict, key, cfg, batch=3) -> list[dict]:
     out["pointflow"] = pred_flow.reshape(batch, kk, nq, 3)
     targets["pointflow"] = flow_target
     ours, _ = policy_lib.loss_terms(cfg, out, targets)
-    compact = dict(cfg.to_dict(), loss_reduction="separate")
-    separate, _ = policy_lib.loss_terms(_Config(compact), out, targets)
+    separate_cfg = ml_collections.ConfigDict(cfg.to_dict())
+    separate_cfg.loss_reduction = "separate"
+    separate, _ = policy_lib.loss_terms(separate_cfg, out, targets)
     return [
         compare("loss on identical predictions and targets", ours, loss.numpy()),
         dict(
@@ -581,14 +583,6 @@ def loss_rows(theirs: dict, key, cfg, batch=3) -> list[dict]:
             note="an alternative form, shown for scale, not a parity row",
         ),
     ]
-
-
-class _Config(dict):
-    """A dict read like a ConfigDict (``cfg.loss.w_pos``, ``cfg.get``)."""
-
-    def __getattr__(self, name):
-        value = self[name]
-        return _Config(value) if isinstance(value, dict) else value
 
 
 # ------------------------------------------------------------------ keyframes
@@ -651,25 +645,15 @@ def keyframe_rows(theirs: dict, episodes=200, seed=0, pad_to=10, k=4) -> list[di
         f"{100 * differ_bisect / rows_total:.1f} % of the next-{k} target rows differ"
     )
     return [
-        dict(
-            name=f"padded keyframes ({pad_to}), steps",
-            shape=[episodes],
-            max_abs_diff=float(worst_kf),
-            max_abs_ref=0.0,
-            relative=float(worst_kf),
-            passed=worst_kf == 0,
-            note=note,
-        ),
-        dict(
-            name=f"next-{k} keyframe targets, steps",
-            shape=[episodes],
-            max_abs_diff=float(worst_targets),
-            max_abs_ref=0.0,
-            relative=float(worst_targets),
-            passed=worst_targets == 0,
-            note="",
-        ),
+        _step_row(f"padded keyframes ({pad_to}), steps", episodes, worst_kf, note),
+        _step_row(f"next-{k} keyframe targets, steps", episodes, worst_targets, ""),
     ]
+
+
+def _step_row(name: str, episodes: int, worst: int, note: str) -> dict:
+    """A ``compare``-style row of integer steps: passes only when no step differs."""
+    return dict(name=name, shape=[episodes], max_abs_diff=float(worst), max_abs_ref=0.0,
+                relative=float(worst), passed=worst == 0, note=note)  # fmt: skip
 
 
 # ------------------------------------------------------------------ main

@@ -338,8 +338,6 @@ class PPIDenoiser(nn.Module):
         if self.use_pointflow and self.separate_pf_cross:
             self.pointflow_cross_layers = _cross_layers(cfg, "pointflow_cross")
         if self.use_keypose or self.use_continuous:
-            lang_kwargs = layer_kwargs(cfg)
-            del lang_kwargs["ffn_residual"]
             if self.separate_arms:
                 # One layer per arm, only the parameters that reach the output.
                 self.lang_cross = [
@@ -347,6 +345,8 @@ class PPIDenoiser(nn.Module):
                     for a in range(2)
                 ]
             else:
+                lang_kwargs = layer_kwargs(cfg)
+                del lang_kwargs["ffn_residual"]  # an attention layer without FFN
                 self.lang_cross = [
                     layers.RelativeAttention(
                         width=d, num_heads=cfg.num_heads, name="lang_cross", **lang_kwargs
