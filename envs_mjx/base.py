@@ -36,6 +36,8 @@ from envs_mjx import camera, raycast, robot, scene, variants
 TOUCH_DIST = 0.002
 # Slack (m) on "the contact point lies between the finger pads" for pinch grasps.
 PINCH_TOLERANCE = 0.004
+# The ray-cast entries of an observation (the rest is proprioception).
+CLOUD_KEYS = ("points", "colors", "segment")
 
 
 @flax.struct.dataclass
@@ -134,6 +136,14 @@ class Env:
 
     ``observe(data, key) -> obs`` is the observation ``step`` ends with (cameras, point
     cloud, proprio) on its own, for benchmarks and tools; None for envs without cameras.
+
+    Rendering the point cloud is most of a step's cost on CPU, and a closed-loop policy
+    reads it only when it re-plans. ``step_without_cloud(state, action)`` is ``step``
+    with the cloud entries of ``obs`` (``CLOUD_KEYS``) carried over unchanged from
+    ``state`` (the rest of ``obs``, ``info``, metrics are fresh), and
+    ``with_cloud(state)`` renders them for the state's own data and observation key
+    (``info["obs_key"]``). So ``with_cloud(step_without_cloud(s, a))`` equals
+    ``step(s, a)``: same physics, same key, same cloud.
     """
 
     name: str
@@ -153,6 +163,8 @@ class Env:
     step: Callable[[State, jax.Array], State]
     expert_plan: Callable[[State], jax.Array]
     observe: Callable[[mjx.Data, jax.Array], dict] | None = None
+    step_without_cloud: Callable[[State, jax.Array], State] | None = None
+    with_cloud: Callable[[State], State] | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -463,7 +475,8 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
     lo, hi = jnp.asarray(si.reach_lo), jnp.asarray(si.reach_hi)
     crop_lo, crop_hi = tuple(config.crop_lo), tuple(config.crop_hi)
 
-    def observe(data: mjx.Data, key: jax.Array) -> dict:
+    def observe_cloud(data: mjx.Data, key: jax.Array) -> dict:
+        """The ray-cast part of the observation: ``points``, ``colors``, ``segment``."""
         light = {}
         if variant.brightness != 1.0 or variant.flicker is not None:
             light["brightness"] = variants.brightness(variant, jax.random.fold_in(key, 1))
@@ -480,14 +493,23 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
             caster=config.ray_caster,
             **light,
         )
+        return {name: cloud[name] for name in CLOUD_KEYS}
+
+    def observe_body(data: mjx.Data) -> dict:
+        """The cheap part of the observation: hand poses, joint positions and velocities."""
         return {
-            "points": cloud["points"],
-            "colors": cloud["colors"],
-            "segment": cloud["segment"],
             "proprio": proprio(si, data),
             "joint_pos": data.qpos[si.arm_qpos_adr.reshape(-1)],
             "joint_vel": data.qvel[si.arm_dof_adr.reshape(-1)],
         }
+
+    def observe(data: mjx.Data, key: jax.Array) -> dict:
+        return {**observe_cloud(data, key), **observe_body(data)}
+
+    def with_cloud(state: State) -> State:
+        return state.replace(
+            obs={**state.obs, **observe_cloud(state.data, state.info["obs_key"])}
+        )
 
     def evaluate(data: mjx.Data, info: dict) -> tuple[dict, jax.Array]:
         touch = contact_summary(si, roles, data)
@@ -554,6 +576,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
             "grasp": jnp.zeros((2, n), bool),
             "grasp_eq_data": jnp.asarray(mj_model.eq_data[si.grasp_eq], jnp.float32),
             "key": next_key,
+            "obs_key": obs_key,
             **extra,
         }
         metrics, success = evaluate(data, info)
@@ -583,7 +606,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         data, _ = jax.lax.scan(substep, data, jnp.arange(substeps, dtype=jnp.float32))
         return data
 
-    def step(state: State, action: jax.Array) -> State:
+    def advance(state: State, action: jax.Array, render: bool) -> State:
         action = jnp.asarray(action, jnp.float32)
         if action.shape != (2, 8):
             raise ValueError(f"action must have shape (2, 8), got {action.shape}")
@@ -612,16 +635,23 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
             "grasp": grasp,
             "grasp_eq_data": rows,
             "key": key,
+            "obs_key": obs_key,
         }
         metrics, success = evaluate(data, info)
         return State(
             data=data,
-            obs=observe(data, obs_key),
+            obs=observe(data, obs_key) if render else {**state.obs, **observe_body(data)},
             reward=success.astype(jnp.float32),
             done=success,
             metrics=metrics,
             info=info,
         )
+
+    def step(state: State, action: jax.Array) -> State:
+        return advance(state, action, render=True)
+
+    def step_without_cloud(state: State, action: jax.Array) -> State:
+        return advance(state, action, render=False)
 
     def expert_plan(state: State) -> jax.Array:
         plan = task.expert(config, si, state)
@@ -645,6 +675,8 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         step=step,
         expert_plan=expert_plan,
         observe=observe,
+        step_without_cloud=step_without_cloud,
+        with_cloud=with_cloud,
     )
 
 
@@ -667,7 +699,13 @@ def vmap_env(env: Env) -> Env:
         step=jax.vmap(env.step),
         expert_plan=jax.vmap(env.expert_plan),
         observe=None if env.observe is None else jax.vmap(env.observe),
+        step_without_cloud=_vmap_or_none(env.step_without_cloud),
+        with_cloud=_vmap_or_none(env.with_cloud),
     )
+
+
+def _vmap_or_none(fn: Callable | None) -> Callable | None:
+    return None if fn is None else jax.vmap(fn)
 
 
 def episode_limit(env: Env, max_steps: int | None = None) -> Env:
@@ -691,6 +729,9 @@ def episode_limit(env: Env, max_steps: int | None = None) -> Env:
         env,
         reset=lambda key: mark(env.reset(key)),
         step=lambda state, action: mark(env.step(state, action)),
+        step_without_cloud=None
+        if env.step_without_cloud is None
+        else lambda state, action: mark(env.step_without_cloud(state, action)),
         max_episode_steps=limit,
     )
 

@@ -63,10 +63,10 @@ __all__ = [
 FORMAT_NAME = "ppi_jax.envs_mjx.demos"
 FORMAT_VERSION = 1
 
-# Per-step info entries that are not stored per frame: the PRNG key is dropped
+# Per-step info entries that are not stored per frame: the PRNG keys are dropped
 # by the rollout, the instruction is per episode (meta/instruction), the step
 # counter is implied by the position in the episode.
-_INFO_NOT_STORED = ("key", "instruction", "step")
+_INFO_NOT_STORED = ("key", "obs_key", "instruction", "step")
 _INFO_STORED_AS_IS = ("object_pose", "grasp")
 # Settings that must match for an existing store to be resumed.
 _RESUME_KEYS = ("format", "format_version", "task", "env_config", "seed", "batch", "settle_steps")

@@ -30,6 +30,16 @@ are outputs only (they never change the dynamics) and far smaller than the
 full ``return_trajectory`` record with its point clouds. Interface-quality
 metrics (``ppi_jax.evaluation``) are computed from them after the rollout.
 
+Point clouds: rendering is most of a step's cost on CPU and the policy reads
+the cloud only when it re-plans, so by default (``cloud="replan"``) the env
+steps between policy calls skip it (``env.step_without_cloud``) and the cloud
+is rendered just before each call (``env.with_cloud``), with the key the
+every-step renderer would have used: the policy sees the same observations.
+``cloud="every_step"`` renders at every step (as a return_trajectory rollout
+always does, since it records every observation); ``cloud="none"`` never
+re-renders after the reset, for policies that do not read the cloud (the
+expert). Envs without ``step_without_cloud`` always render every step.
+
 PRNG discipline: episode ``i`` of ``rollout(..., key, ...)`` uses
 ``fold_in(key, i)``, so its result does not depend on ``num_envs``; that key
 is split into named keys for the reset, the policy's ``init`` and its ``act``,
@@ -45,7 +55,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+CLOUD_MODES = ("replan", "every_step", "none")
+
 __all__ = [
+    "CLOUD_MODES",
     "Policy",
     "as_policy",
     "episode_keys",
@@ -220,8 +233,8 @@ def _update_tally(tally: _Tally, state, steps_taken: jax.Array) -> _Tally:
 
 
 def _recorded_info(info: dict) -> dict:
-    """Info entries worth stacking per step: all but the per-step PRNG key."""
-    return {k: v for k, v in info.items() if k != "key"}
+    """Info entries worth stacking per step: all but the per-step PRNG keys."""
+    return {k: v for k, v in info.items() if k not in ("key", "obs_key")}
 
 
 def _select(live: jax.Array, new, old):
@@ -237,6 +250,7 @@ def _build_episode_fn(
     return_trajectory: bool,
     step_log: Callable | None = None,
     carry_log: bool = False,
+    cloud: str = "replan",
 ) -> Callable:
     """Returns ``episode(params, episode_key) -> dict`` for ONE episode (unbatched).
 
@@ -250,10 +264,17 @@ def _build_episode_fn(
     num_executed = min(replan_every, max_steps)
     num_periods = -(-max_steps // num_executed)
     has_overrun = num_periods * num_executed != max_steps
+    lazy = (
+        cloud != "every_step"
+        and not return_trajectory
+        and getattr(env, "step_without_cloud", None) is not None
+    )
+    step_fn = env.step_without_cloud if lazy else env.step
+    render_before_call = lazy and cloud == "replan"
 
     def env_step(inner, action):
         state, tally, t = inner
-        next_state = env.step(state, action)
+        next_state = step_fn(state, action)
         next_tally = _update_tally(tally, next_state, t + 1)
         if has_overrun:
             live = t < max_steps
@@ -278,6 +299,8 @@ def _build_episode_fn(
     def period(params, act_key, loop):
         """One policy call, then its first ``num_executed`` actions open-loop."""
         state, policy_carry, tally, t = loop
+        if render_before_call:
+            state = env.with_cloud(state)
         actions, policy_carry = policy.act(
             params, state, policy_carry, jax.random.fold_in(act_key, t)
         )
@@ -329,6 +352,7 @@ def _compiled_rollout(
     return_trajectory: bool,
     step_log: Callable | None = None,
     carry_log: bool = False,
+    cloud: str = "replan",
 ) -> Callable:
     """The jitted batched rollout, cached per (env, policy, static settings).
 
@@ -341,13 +365,13 @@ def _compiled_rollout(
     def build():
         episode = _build_episode_fn(
             env, as_policy(policy), max_steps, replan_every, return_trajectory, step_log,
-            carry_log,
+            carry_log, cloud,
         )  # fmt: skip
         return jax.jit(jax.vmap(episode, in_axes=(None, 0)))
 
     # A Policy is keyed by its two functions, so equal Policies share the cache.
     identity = (env, *policy) if isinstance(policy, Policy) else (env, policy)
-    static = (max_steps, replan_every, return_trajectory, step_log, bool(carry_log))
+    static = (max_steps, replan_every, return_trajectory, step_log, bool(carry_log), cloud)
     return _ROLLOUT_CACHE.get_or_build(identity, static, build)
 
 
@@ -362,6 +386,7 @@ def rollout_episodes(
     return_trajectory: bool = False,
     step_log: Callable | None = None,
     carry_log: bool = False,
+    cloud: str = "replan",
 ) -> dict:
     """Rolls out one episode per key, batched, as one jitted function.
 
@@ -377,6 +402,10 @@ def rollout_episodes(
         function recorded at every env step (``state`` is the one ``action`` was
         taken in, ``next_state`` its outcome), e.g. ``envs_mjx.metrics.ground_truth_step``.
       carry_log: also record the policy's carry after every policy call.
+      cloud: when the point cloud is rendered: ``"replan"`` (before each policy
+        call), ``"every_step"`` or ``"none"`` (only at reset); see the module
+        docstring. Per-episode results of ``"replan"`` and ``"every_step"`` are
+        the same.
 
     Returns:
       A dict of per-episode arrays, leading axis E:
@@ -405,8 +434,10 @@ def rollout_episodes(
         )
     if step_log is not None and not callable(step_log):
         raise ValueError(f"step_log must be a function or None; got {type(step_log).__name__}")
+    if cloud not in CLOUD_MODES:
+        raise ValueError(f"cloud must be one of {CLOUD_MODES}; got {cloud!r}")
     run = _compiled_rollout(
-        env, policy, max_steps, replan_every, return_trajectory, step_log, carry_log
+        env, policy, max_steps, replan_every, return_trajectory, step_log, carry_log, cloud
     )
     return run(params, keys)
 
@@ -423,6 +454,7 @@ def rollout(
     return_trajectory: bool = False,
     step_log: Callable | None = None,
     carry_log: bool = False,
+    cloud: str = "replan",
 ) -> dict:
     """Rolls out ``num_envs`` episodes; episode ``i`` uses ``fold_in(key, i)``.
 
@@ -439,4 +471,5 @@ def rollout(
         return_trajectory=return_trajectory,
         step_log=step_log,
         carry_log=carry_log,
+        cloud=cloud,
     )

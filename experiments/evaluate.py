@@ -302,6 +302,7 @@ def evaluate_policy(
     progress: bool = False,
     desc: str | None = None,
     record: int = 0,
+    cloud: str = "replan",
 ) -> dict:
     """Rolls out ``num_episodes`` episodes in batches and scores them.
 
@@ -316,6 +317,9 @@ def evaluate_policy(
       progress: show a tqdm bar over batches.
       record: keep :func:`episode_recordings` of the first ``record`` episodes (every
         batch then logs geom poses too, :func:`recording_step_log`: one program).
+      cloud: when the rollout renders the point cloud (``envs_mjx.rollout.CLOUD_MODES``):
+        before each policy call by default; ``"none"`` for a policy that never reads
+        it (the expert).
     Returns:
       ``episodes``: (num_episodes,) arrays of :func:`score_episodes`;
       ``summary``: ``evaluation.summarize_episodes`` of them;
@@ -343,7 +347,7 @@ def evaluate_policy(
         keys = episode_keys(key, batch_size, first)
         result = rollout_episodes(
             env, policy, params, keys, max_steps, replan_every,
-            step_log=step_log, carry_log=True,
+            step_log=step_log, carry_log=True, cloud=cloud,
         )  # fmt: skip
         keep = min(batch_size, num_episodes - first)
         result = jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], jax.device_get(result))
@@ -601,6 +605,7 @@ def run(args, prepared: dict | None = None, log=print) -> list[dict]:
             replan_every=s["replan_every"], seed=args.seed, batch_size=args.batch_size,
             settle_steps=s["settle_steps"], rule=s["rule"], progress=not args.no_progress,
             desc=f"{task}/{variant}", record=args.videos,
+            cloud="replan" if args.policy == "ppi" else "none",
         )  # fmt: skip
         ppi = args.policy == "ppi"
         report = {

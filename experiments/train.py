@@ -156,13 +156,24 @@ def eval_env(config):
     return harness.make_env(config.task, run_config=config)
 
 
+# Episodes per jitted rollout at most: CPU rollouts stay <= 64 (README, Known issues).
+MAX_EVAL_BATCH = 64
+
+
+def eval_batch_size(num_episodes: int) -> int:
+    """Episodes per batch: the fewest batches of <= MAX_EVAL_BATCH, evenly filled
+    (64 -> one batch of 64, 200 -> four of 50), so no batch is mostly padding."""
+    batches = math.ceil(num_episodes / MAX_EVAL_BATCH)
+    return math.ceil(num_episodes / batches)
+
+
 def evaluate(config, workdir: str, env=None, log=print) -> dict:
     """Closed-loop success of the policy in ``workdir``; writes ``workdir/eval.json``.
 
     The same code path as ``python -m experiments.evaluate`` (``evaluate_policy``),
-    all ``config.eval.num_episodes`` episodes in one batch; besides the success
-    rate the report has the harness's steps to success, interface errors and
-    hand-table contacts.
+    in batches of :func:`eval_batch_size`; besides the success rate the report has
+    the harness's steps to success, interface errors and hand-table contacts, and
+    the returned dict also the harness's whole ``summary``.
     """
     from experiments import evaluate as harness
     from ppi_jax.evaluation import keyframe_rule
@@ -176,7 +187,7 @@ def evaluate(config, workdir: str, env=None, log=print) -> dict:
     max_steps = e.max_steps or env.max_episode_steps
     result = harness.evaluate_policy(
         env, rollout_policy, params, num_episodes=e.num_episodes, max_steps=max_steps,
-        replan_every=e.replan_every, seed=e.seed, batch_size=e.num_episodes,
+        replan_every=e.replan_every, seed=e.seed, batch_size=eval_batch_size(e.num_episodes),
         settle_steps=config.demos.settle_steps, rule=keyframe_rule(config.data),
     )  # fmt: skip
     summary, wall = result["summary"], result["wall_s"]
@@ -202,7 +213,7 @@ def evaluate(config, workdir: str, env=None, log=print) -> dict:
         f"({summary['successes']}/{summary['num_episodes']}, "
         f"95% CI {100 * lo:.0f}-{100 * hi:.0f}%) in {wall:.0f} s"
     )
-    return report
+    return {**report, "summary": summary}
 
 
 # The in-training evaluations draw their episodes from this offset of eval.seed, so
