@@ -1,0 +1,270 @@
+"""The results tables and chart, from the committed results files alone.
+
+    python -m experiments.results_table                   # print the Markdown
+    python -m experiments.results_table --write_readme    # regenerate README's section
+    python -m experiments.results_table --check           # exit 1 if README is stale
+
+Reads every ``results/<preset>/<task>/<variant>/seed<k>.json`` (written by
+``experiments.sweep``) and renders, per preset: the tasks x variants table of
+success rates with their 95 % intervals and the paper's numbers beside them,
+the 7-task mean, and per cell the episodes, seeds, time and machine. One seed:
+the cell's Wilson interval. Several seeds: their mean, the 95 % t-interval of
+that mean and the spread (min-max). A failed cell shows as failed. The chart,
+``docs/images/results.png``, draws the ``ppi`` success per task with the same
+intervals, beside the paper's.
+
+The README's Results section is the Markdown between the two markers
+``<!-- results:start -->`` and ``<!-- results:end -->``, never edited by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+from experiments import paper_results
+from experiments.sweep import RESULTS_DIR, iter_records
+
+START, END = "<!-- results:start -->", "<!-- results:end -->"
+README = "README.md"
+CHART = os.path.join("docs", "images", "results.png")
+PRESET_ORDER = ("cpu", "simple", "paper", "paper_long")
+VARIANT_ORDER = ("ppi", "continuous_on_pointflow", "continuous_on_keypose", "keyframe",
+                 "continuous")  # fmt: skip
+# Two-sided 95 % quantiles of Student's t for 1..10 degrees of freedom.
+T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+
+
+def t95(dof: int) -> float:
+    return T95[dof - 1] if dof <= len(T95) else 1.96
+
+
+def summarize_seeds(records: list[dict]) -> dict:
+    """One (task, variant, preset) over its seeds.
+
+    Returns ``status`` (done | failed | partial), ``seeds``, ``episodes`` (per seed),
+    ``mean`` success (fraction), ``ci95`` (Wilson for one seed, t-interval of the
+    mean for several), ``spread`` (min, max) over seeds, mean ``wall_s`` of a cell
+    and the ``machines``.
+    """
+    done = [r for r in records if r.get("status") == "done"]
+    failed = [r for r in records if r.get("status") != "done"]
+    out = {"status": "failed" if not done else ("partial" if failed else "done"),
+           "seeds": len(done), "failed": len(failed),
+           "machines": sorted({r.get("machine", "?") for r in records})}  # fmt: skip
+    if not done:
+        return out
+    rates = [r["success_rate"] for r in done]
+    mean = sum(rates) / len(rates)
+    if len(done) == 1:
+        ci = tuple(done[0]["success_ci95"])
+    else:
+        sd = math.sqrt(sum((x - mean) ** 2 for x in rates) / (len(rates) - 1))
+        half = t95(len(rates) - 1) * sd / math.sqrt(len(rates))
+        ci = (max(0.0, mean - half), min(1.0, mean + half))
+    out.update(
+        mean=mean, ci95=ci, spread=(min(rates), max(rates)),
+        episodes=sorted({r["episodes"] for r in done}),
+        wall_s=sum(sum(r["wall_s"].values()) for r in done) / len(done),
+    )  # fmt: skip
+    return out
+
+
+def group(records) -> dict:
+    """``{preset: {(task, variant): [records]}}``."""
+    out: dict = {}
+    for r in records:
+        out.setdefault(r["preset"], {}).setdefault((r["task"], r["variant"]), []).append(r)
+    return out
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def format_cell(s: dict) -> str:
+    if s["status"] == "failed":
+        return "failed"
+    text = f"{_pct(s['mean'])} ({_pct(s['ci95'][0])}-{_pct(s['ci95'][1])})"
+    if s["seeds"] > 1:
+        text += f" [{_pct(s['spread'][0])}-{_pct(s['spread'][1])}]"
+    if s["failed"]:
+        text += f", {s['failed']} failed"
+    return text
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.0f} min"
+
+
+def preset_section(preset: str, cells: dict) -> str:
+    """Markdown of one preset: success table (variants as columns), then the cell details."""
+    variants = [v for v in VARIANT_ORDER if any(k[1] == v for k in cells)]
+    tasks = [t for t, _ in paper_results.TASKS if any(k[0] == t for k in cells)]
+    summaries = {k: summarize_seeds(v) for k, v in cells.items()}
+    header = ["task"]
+    for v in variants:
+        header += [f"{v} (ours)", f"{v} (paper)"]
+    lines = [f"### Preset `{preset}`", "",
+             "Success % (95 % interval)" + (" [seed spread]" if any(
+                 s["seeds"] > 1 for s in summaries.values()) else "")
+             + "; the paper's numbers: full PPI as the mean of 3 checkpoints, the ablations "
+             "their best checkpoint.", "",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]  # fmt: skip
+    for task in tasks:
+        row = [task]
+        for v in variants:
+            s = summaries.get((task, v))
+            paper = paper_results.paper_value(task, v)
+            row += [format_cell(s) if s else "", "" if paper is None else f"{paper:.1f}"]
+        lines.append("| " + " | ".join(row) + " |")
+    mean_row = ["mean"]
+    for v in variants:
+        done = [summaries[(t, v)] for t in tasks if (t, v) in summaries]
+        ok = [s for s in done if s["status"] != "failed"]
+        complete = len(ok) == len(paper_results.TASKS)
+        ours = sum(s["mean"] for s in ok) / len(ok) if ok else None
+        label = "" if ours is None else _pct(ours) + ("" if complete else f" ({len(ok)} of 7)")
+        paper = [paper_results.paper_value(t, v) for t, _ in paper_results.TASKS]
+        mean_row += [label, f"{sum(paper) / len(paper):.1f}"]
+    lines.append("| " + " | ".join(mean_row) + " |")
+    lines += ["", "| task | variant | seeds | episodes | steps to success | pointflow error "
+              "(mm, median) | keypose error (mm / deg, median) | time per cell | machine |",
+              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for task in tasks:
+        for v in variants:
+            recs = [r for r in cells.get((task, v), []) if r.get("status") == "done"]
+            s = summaries.get((task, v))
+            if s is None:
+                continue
+            if not recs:
+                lines.append(f"| {task} | {v} | 0 | | | | | | {', '.join(s['machines'])} |")
+                continue
+
+            def mean_of(name, recs=recs):
+                vals = [r[name] for r in recs if r.get(name) is not None]
+                return None if not vals else sum(vals) / len(vals)
+
+            steps = mean_of("steps_to_success")
+            flow = mean_of("pointflow_error_mm_median")
+            pos = mean_of("keypose_position_error_mm_median")
+            rot = mean_of("keypose_rotation_error_deg_median")
+            lines.append(
+                f"| {task} | {v} | {s['seeds']} | {'/'.join(map(str, s['episodes']))} | "
+                f"{'' if steps is None else f'{steps:.0f}'} | "
+                f"{'' if flow is None else f'{flow:.0f}'} | "
+                f"{'' if pos is None else f'{pos:.0f}'} / {'' if rot is None else f'{rot:.0f}'} | "
+                f"{_minutes(s['wall_s'])} | {', '.join(s['machines'])} |"
+            )
+    return "\n".join(lines)
+
+
+def render(records) -> str:
+    """The README's Results section (without the markers) from results records."""
+    by_preset = group(records)
+    if not by_preset:
+        return "No results files yet (`python -m experiments.sweep` writes them)."
+    presets = sorted(by_preset, key=lambda p: (PRESET_ORDER + (p,)).index(p))
+    parts = [
+        "Generated by `python -m experiments.results_table --write_readme` from "
+        f"`{RESULTS_DIR}/` ({sum(len(v) for c in by_preset.values() for v in c.values())} "
+        "results files); each file is one cell of `python -m experiments.sweep`.",
+    ]
+    parts += [preset_section(p, by_preset[p]) for p in presets]
+    if any(k[1] == "ppi" for cells in by_preset.values() for k in cells):
+        parts.append(f"![ppi success per task, ours beside the paper's]({CHART})")
+    return "\n\n".join(parts)
+
+
+def replace_section(text: str, section: str) -> str:
+    """``text`` with the part between the markers replaced by ``section``."""
+    if START not in text or END not in text:
+        raise ValueError(f"the README has no {START} ... {END} markers")
+    head, rest = text.split(START, 1)
+    _, tail = rest.split(END, 1)
+    return f"{head}{START}\n{section}\n{END}{tail}"
+
+
+def current_section(text: str) -> str:
+    if START not in text or END not in text:
+        raise ValueError(f"the README has no {START} ... {END} markers")
+    return text.split(START, 1)[1].split(END, 1)[0].strip("\n")
+
+
+def plot(records, path: str = CHART) -> str | None:
+    """Bar chart of ``ppi`` success per task and preset with 95 % whiskers, paper beside."""
+    from matplotlib.figure import Figure
+
+    by_preset = group(records)
+    presets = [p for p in PRESET_ORDER if any(k[1] == "ppi" for k in by_preset.get(p, {}))]
+    if not presets:
+        return None
+    tasks = [t for t, _ in paper_results.TASKS]
+    width = 0.8 / (len(presets) + 1)
+    fig = Figure(figsize=(9, 3.6))
+    ax = fig.add_subplot()
+    xs = range(len(tasks))
+    for i, preset in enumerate(presets):
+        heights, lows, highs = [], [], []
+        for t in tasks:
+            recs = by_preset[preset].get((t, "ppi"))
+            s = summarize_seeds(recs) if recs else None
+            if s is None or s["status"] == "failed":
+                heights.append(0.0), lows.append(0.0), highs.append(0.0)
+                continue
+            heights.append(100 * s["mean"])
+            lows.append(100 * (s["mean"] - s["ci95"][0]))
+            highs.append(100 * (s["ci95"][1] - s["mean"]))
+        ax.bar([x + i * width for x in xs], heights, width, yerr=[lows, highs], capsize=3,
+               label=f"ppi-jax, {preset}")  # fmt: skip
+    ax.bar([x + len(presets) * width for x in xs], [paper_results.PPI_MEAN[t] for t in tasks],
+           width, color="0.7", label="paper (3 checkpoints)")  # fmt: skip
+    ax.set_xticks([x + len(presets) * width / 2 for x in xs])
+    ax.set_xticklabels([short for _, short in paper_results.TASKS])
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.results_table", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--results", default=RESULTS_DIR)
+    p.add_argument("--readme", default=README)
+    p.add_argument("--write_readme", action="store_true", help="rewrite the README section")
+    p.add_argument("--check", action="store_true", help="exit 1 if the README section differs")
+    p.add_argument("--chart", default=CHART, help="bar chart path ('' for none)")
+    args = p.parse_args(argv)
+    try:
+        records = list(iter_records(args.results)) if os.path.isdir(args.results) else []
+        section = render(records)
+        with open(args.readme) as f:
+            text = f.read()
+        if args.check:
+            if current_section(text) != section:
+                print(f"error: {args.readme}'s results section is stale; run "
+                      "python -m experiments.results_table --write_readme", file=sys.stderr)
+                return 1
+            return 0
+    except (ValueError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if args.chart:
+        plot(records, args.chart)
+    if args.write_readme:
+        with open(args.readme, "w") as f:
+            f.write(replace_section(text, section))
+        print(f"wrote the results section of {args.readme}")
+    else:
+        print(section)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

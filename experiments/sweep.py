@@ -1,0 +1,412 @@
+"""A resumable grid of results cells: tasks x ablation variants x training seeds, one preset.
+
+    python -m experiments.sweep --tasks all --variants ppi --seeds 0 --preset cpu
+    python -m experiments.sweep --tasks lift_ball push_box --seeds 0 1 2 --dry_run
+
+A cell is one (task, variant, preset, seed): the task's demonstration store
+(made once per task and cloud size, ``data/<task>.zarr``, shared by all its
+cells) -> training in ``<runs>/<preset>/<task>/<variant>/seed<k>`` -> a
+closed-loop evaluation of ``--episodes`` episodes, then, if asked, the same
+on each generalisation scene (``--scene_variants``). The cell's outcome is one
+small JSON file, ``<results>/<preset>/<task>/<variant>/seed<k>.json``
+(:func:`cell_record` lists its fields); ``experiments.results_table`` builds
+the README's tables from these files alone.
+
+Resuming: a cell whose file says ``done`` is skipped, so rerunning the same
+command continues the grid; a cell interrupted mid-way (Ctrl-C, kill -9)
+resumes training from its last checkpoint and reruns its evaluation. A cell
+that raises keeps a ``failed`` file with the error and is retried only with
+``--retry_failed``. Each file is the work of one cell on one machine, so cells
+run on different machines merge by copying files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+import traceback
+from typing import Any, NamedTuple
+
+RESULTS_DIR = "results"
+RUNS_DIR = os.path.join("runs", "sweep")
+DEFAULT_EPISODES = 200
+# Seconds per cell when no finished cell of the preset is there to time it from:
+# the cpu preset's lift_ball cell on a 2-core CPU (README, Results).
+FALLBACK_CELL_S = {"cpu": 1500.0}
+RECORD_VERSION = 1
+
+
+class Cell(NamedTuple):
+    """One results cell."""
+
+    task: str
+    variant: str
+    preset: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.preset}/{self.task}/{self.variant}/seed{self.seed}"
+
+
+# ------------------------------------------------------------------------ the grid
+def grid(tasks, variants, seeds, preset: str) -> list[Cell]:
+    """Cells in task-major order (all cells of a task share its demonstrations)."""
+    return [Cell(t, v, preset, int(s)) for t in tasks for v in variants for s in seeds]
+
+
+def result_path(results_dir: str, cell: Cell) -> str:
+    return os.path.join(results_dir, cell.preset, cell.task, cell.variant, f"seed{cell.seed}.json")
+
+
+def run_dir(runs_dir: str, cell: Cell) -> str:
+    return os.path.join(runs_dir, cell.preset, cell.task, cell.variant, f"seed{cell.seed}")
+
+
+def read_record(path: str) -> dict | None:
+    """The cell file at ``path``, or None when there is none (a corrupt file is an error)."""
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not a valid results file ({error}); delete it to rerun") from None
+
+
+def cells_left(cells: list[Cell], results_dir: str, retry_failed: bool = False) -> list[Cell]:
+    """The cells without a ``done`` file (and without a ``failed`` one unless retrying)."""
+    left = []
+    for cell in cells:
+        record = read_record(result_path(results_dir, cell))
+        if record is None or (retry_failed and record.get("status") != "done"):
+            left.append(cell)
+    return left
+
+
+def estimate_cell_s(preset: str, results_dir: str) -> float | None:
+    """Mean total wall time of the preset's finished cells, else the built-in figure."""
+    totals = [
+        sum(r["wall_s"].values())
+        for r in iter_records(results_dir)
+        if r.get("preset") == preset and r.get("status") == "done"
+    ]
+    if totals:
+        return float(sum(totals) / len(totals))
+    return FALLBACK_CELL_S.get(preset)
+
+
+def iter_records(results_dir: str):
+    """Every results file under ``results_dir`` (sorted by path)."""
+    for root, _, files in sorted(os.walk(results_dir)):
+        for name in sorted(files):
+            if name.endswith(".json"):
+                record = read_record(os.path.join(root, name))
+                if record is not None:
+                    yield record
+
+
+# ----------------------------------------------------------------------- one cell
+def cell_config(cell: Cell, episodes: int):
+    """The training config of ``cell``: its preset and variant, seed, evaluation size."""
+    import ml_collections
+
+    from experiments.configs import ppi as ppi_configs
+
+    base = ppi_configs.get_config(f"{cell.task},{cell.preset},{cell.variant}")
+    config = ml_collections.ConfigDict(base.to_dict())
+    config.seed = int(cell.seed)
+    config.eval.num_episodes = int(episodes)
+    config.run_name = cell.name.replace("/", "_")
+    config.lock()
+    return config
+
+
+def config_hash(config) -> str:
+    """A short content hash of the config (sorted JSON), to tell cells' settings apart."""
+    text = json.dumps(config.to_dict(), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def machine() -> str:
+    """The accelerator JAX computes on: the GPU's name, or the CPU model and cores."""
+    import jax
+
+    device = jax.devices()[0]
+    if device.platform != "cpu":
+        return f"{device.device_kind} x{jax.device_count()}"
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{model}, {cores} cores"
+
+
+def commit() -> str:
+    """The checked-out commit, with ``+dirty`` when tracked files differ from it."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                              text=True, check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=here, capture_output=True, text=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def _scaled(value, scale: float):
+    return None if value is None else float(value) * scale
+
+
+def eval_fields(summary: dict) -> dict:
+    """What a results file keeps of an evaluation summary (errors in mm and degrees)."""
+    return {
+        "episodes": summary["num_episodes"],
+        "successes": summary["successes"],
+        "success_rate": summary["success_rate"],
+        "success_ci95": list(summary["success_ci95"]),
+        "final_success_rate": summary["final_success_rate"],
+        "steps_to_success": summary["mean_steps_to_success"],
+        "steps_to_success_median": summary["median_steps_to_success"],
+        "pointflow_error_mm": _scaled(summary.get("pointflow_error"), 1e3),
+        "pointflow_error_mm_median": _scaled(summary.get("pointflow_error_median"), 1e3),
+        "keypose_position_error_mm": _scaled(summary.get("keypose_pos_error"), 1e3),
+        "keypose_position_error_mm_median": _scaled(summary.get("keypose_pos_error_median"), 1e3),
+        "keypose_rotation_error_deg": _scaled(summary.get("keypose_rot_error"), 180 / math.pi),
+        "keypose_rotation_error_deg_median": _scaled(
+            summary.get("keypose_rot_error_median"), 180 / math.pi
+        ),
+        "table_contacts_per_episode": summary.get("table_contacts_per_episode"),
+    }
+
+
+def cell_record(cell: Cell, config, train_summary: dict, evaluation: dict, scene: dict,
+                wall_s: dict) -> dict:  # fmt: skip
+    """The results file of a finished cell.
+
+    Top-level fields: ``task``, ``variant``, ``preset``, ``seed``, ``status``, the
+    evaluation's (:func:`eval_fields`: ``episodes``, ``success_rate``,
+    ``success_ci95`` (Wilson), ``steps_to_success``, ``pointflow_error_mm``,
+    ``keypose_position_error_mm``, ``keypose_rotation_error_deg``, ...),
+    ``train_steps``, ``train_loss``, ``val_loss``, ``wall_s`` per phase (demos,
+    train, eval, scenes), ``machine``, ``commit``, ``config_hash``, the evaluation
+    settings, and ``variants``: per generalisation scene, its evaluation fields.
+    """
+    return {
+        "record_version": RECORD_VERSION,
+        **cell._asdict(),
+        "status": "done",
+        **eval_fields(evaluation),
+        "train_steps": int(train_summary["step"]),
+        "train_loss": train_summary.get("train_loss"),
+        "val_loss": train_summary.get("val_loss"),
+        "best_step": train_summary.get("best_step"),
+        "samples_per_s": train_summary.get("samples_per_s"),
+        "eval_seed": int(config.eval.seed),
+        "replan_every": int(config.eval.replan_every),
+        "checkpoint": config.eval.which,
+        "demonstrations": int(config.demos.num_episodes),
+        "wall_s": {k: round(float(v), 1) for k, v in wall_s.items()},
+        "machine": machine(),
+        "commit": commit(),
+        "config_hash": config_hash(config),
+        "variants": scene,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def failed_record(cell: Cell, config, error: BaseException, wall_s: dict) -> dict:
+    """The results file of a cell that raised: the error, where it happened, no numbers."""
+    return {
+        "record_version": RECORD_VERSION,
+        **cell._asdict(),
+        "status": "failed",
+        "error": f"{type(error).__name__}: {error}",
+        "traceback": traceback.format_exc(limit=8),
+        "wall_s": {k: round(float(v), 1) for k, v in wall_s.items()},
+        "machine": machine(),
+        "commit": commit(),
+        "config_hash": None if config is None else config_hash(config),
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def write_json_atomic(path: str, record: dict) -> None:
+    """Writes ``record`` to ``path`` through a temporary file and a rename."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=2)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def scene_seed(config) -> int:
+    """Evaluation seed of the generalisation scenes: apart from training's and the default's."""
+    return int(config.eval.seed) + 1000
+
+
+def evaluate_scenes(config, workdir: str, scene_variants, episodes: int, log=print) -> dict:
+    """Success of the cell's policy on each generalisation scene (``envs_mjx.variants``)."""
+    from experiments import evaluate as harness
+    from experiments import train as trainer
+    from ppi_jax.evaluation import keyframe_rule
+
+    e, out = config.eval, {}
+    loaded = harness.load_ppi_policy(workdir, which=e.which, ema=e.ema)
+    for variant in scene_variants:
+        env = harness.make_env(config.task, variant, run_config=config)
+        policy, params = harness.ppi_policy(
+            workdir, env, config, sampler=e.sampler or None,
+            steps=e.num_inference_steps or None, loaded=loaded,
+        )  # fmt: skip
+        result = harness.evaluate_policy(
+            env, policy, params, num_episodes=episodes,
+            max_steps=e.max_steps or env.max_episode_steps, replan_every=e.replan_every,
+            seed=scene_seed(config), batch_size=trainer.eval_batch_size(episodes),
+            settle_steps=config.demos.settle_steps, rule=keyframe_rule(config.data),
+        )  # fmt: skip
+        out[variant] = {**eval_fields(result["summary"]), "seed": scene_seed(config),
+                        "wall_s": round(result["wall_s"], 1)}  # fmt: skip
+        log(f"  {variant}: {100 * result['summary']['success_rate']:.1f}% "
+            f"({result['summary']['successes']}/{episodes}) in {result['wall_s']:.0f} s")  # fmt: skip
+    return out
+
+
+def run_cell(cell: Cell, *, episodes: int, results_dir: str, runs_dir: str,
+             scene_variants=(), scene_episodes: int = 0, log=print) -> dict:  # fmt: skip
+    """Runs one cell end to end and writes its results file; returns the record."""
+    from experiments import train as trainer
+
+    config, wall = None, {}
+    start = time.perf_counter()
+    try:
+        config = cell_config(cell, episodes)
+        workdir = run_dir(runs_dir, cell)
+        out = trainer.run(config, workdir, do_eval=True, log=lambda m: log(f"  {m}"))
+        wall = {"demos": out["demos_s"], "train": out["train_s"],
+                "eval": out["eval"]["wall_s"]}  # fmt: skip
+        scene_start = time.perf_counter()
+        scene = evaluate_scenes(config, workdir, scene_variants, scene_episodes or episodes, log)
+        if scene_variants:
+            wall["scenes"] = time.perf_counter() - scene_start
+        record = cell_record(cell, config, out["train"], out["eval"]["summary"], scene, wall)
+    except KeyboardInterrupt:
+        raise
+    except Exception as error:  # noqa: BLE001 -- a failed cell is a result, kept in its file
+        wall.setdefault("total", time.perf_counter() - start)
+        record = failed_record(cell, config, error, wall)
+    write_json_atomic(result_path(results_dir, cell), record)
+    return record
+
+
+# --------------------------------------------------------------------------- CLI
+def _fmt_s(seconds: float | None) -> str:
+    if seconds is None:
+        return "unknown"
+    hours, rest = divmod(int(round(seconds)), 3600)
+    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from ppi_jax import presets
+
+    p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--tasks", nargs="+", default=["all"], help="task names, or 'all'")
+    p.add_argument("--variants", nargs="+", default=["ppi"],
+                   help=f"ablation variants {tuple(presets.VARIANTS)}, or 'all'")  # fmt: skip
+    p.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds")
+    p.add_argument("--preset", default="cpu", help="cpu | simple | paper | paper_long")
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
+                   help=f"closed-loop episodes per cell (default {DEFAULT_EPISODES})")  # fmt: skip
+    p.add_argument("--scene_variants", nargs="*", default=[],
+                   help="generalisation scenes (envs_mjx.variants names, groups or 'all') "
+                   "to evaluate each cell on too")
+    p.add_argument("--scene_episodes", type=int, default=0,
+                   help="episodes per generalisation scene (0: --episodes)")
+    p.add_argument("--results", default=RESULTS_DIR, help=f"results root (default {RESULTS_DIR})")
+    p.add_argument("--runs", default=RUNS_DIR, help=f"run directories (default {RUNS_DIR})")
+    p.add_argument("--retry_failed", action="store_true", help="rerun cells that failed")
+    p.add_argument("--dry_run", action="store_true", help="list the cells left and stop")
+    return p
+
+
+def parse_cells(args) -> list[Cell]:
+    """The grid the arguments name (ValueError names a bad task, variant or preset)."""
+    from envs_mjx import registry
+    from experiments.configs import ppi as ppi_configs
+    from ppi_jax import presets
+
+    tasks = list(registry.ALL_TASKS) if args.tasks == ["all"] else args.tasks
+    variants = list(presets.VARIANTS) if args.variants == ["all"] else args.variants
+    for task in tasks:
+        if task not in registry.ALL_TASKS:
+            raise ValueError(f"unknown task {task!r}; valid: {', '.join(registry.ALL_TASKS)}")
+    for variant in variants:
+        if variant not in presets.VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; valid: {', '.join(presets.VARIANTS)}")
+    known = (*presets.PRESETS, *ppi_configs.TRAINING_PRESETS)
+    if args.preset not in known:
+        raise ValueError(f"unknown preset {args.preset!r}; valid: {', '.join(known)}")
+    if args.episodes < 1 or args.scene_episodes < 0:
+        raise ValueError("--episodes must be >= 1 and --scene_episodes >= 0")
+    if any(s < 0 for s in args.seeds):
+        raise ValueError(f"--seeds must be >= 0, got {args.seeds}")
+    from envs_mjx import variants as scenes
+
+    args.scene_variants = [v for v in scenes.expand(args.scene_variants) if v != scenes.DEFAULT]
+    return grid(tasks, variants, args.seeds, args.preset)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cells = parse_cells(args)
+        left = cells_left(cells, args.results, args.retry_failed)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    per_cell = estimate_cell_s(args.preset, args.results)
+    total = None if per_cell is None else per_cell * len(left)
+    print(f"{len(cells)} cells, {len(cells) - len(left)} finished, {len(left)} left "
+          f"(about {_fmt_s(per_cell)} each, {_fmt_s(total)} in all)")  # fmt: skip
+    if args.dry_run:
+        for cell in left:
+            print(f"  {cell.name}")
+        return 0
+    from absl import logging
+
+    logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO
+    failures = 0
+    for i, cell in enumerate(left, 1):
+        print(f"[{i}/{len(left)}] {cell.name}: start", flush=True)
+        record = run_cell(cell, episodes=args.episodes, results_dir=args.results,
+                          runs_dir=args.runs, scene_variants=args.scene_variants,
+                          scene_episodes=args.scene_episodes)  # fmt: skip
+        seconds = sum(record["wall_s"].values())
+        if record["status"] == "done":
+            lo, hi = record["success_ci95"]
+            print(f"[{i}/{len(left)}] {cell.name}: {100 * record['success_rate']:.1f}% "
+                  f"(95% CI {100 * lo:.0f}-{100 * hi:.0f}, {record['episodes']} episodes) "
+                  f"in {_fmt_s(seconds)} -> {result_path(args.results, cell)}", flush=True)  # fmt: skip
+        else:
+            failures += 1
+            print(f"[{i}/{len(left)}] {cell.name}: FAILED ({record['error']}) -> "
+                  f"{result_path(args.results, cell)}", flush=True)  # fmt: skip
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

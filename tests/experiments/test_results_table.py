@@ -1,0 +1,73 @@
+"""experiments.results_table: tables from results files, and the README kept in step."""
+
+import math
+import os
+
+import pytest
+
+from experiments import paper_results, results_table, sweep
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _record(task, variant="ppi", seed=0, rate=0.5, episodes=200, status="done"):
+    from ppi_jax.evaluation import wilson_interval
+
+    k = round(rate * episodes)
+    return {"task": task, "variant": variant, "preset": "cpu", "seed": seed, "status": status,
+            "episodes": episodes, "success_rate": k / episodes,
+            "success_ci95": list(wilson_interval(k, episodes)), "steps_to_success": 50.0,
+            "pointflow_error_mm_median": 12.0, "keypose_position_error_mm_median": 30.0,
+            "keypose_rotation_error_deg_median": 5.0, "machine": "cpu x2",
+            "wall_s": {"demos": 60.0, "train": 600.0, "eval": 240.0}}  # fmt: skip
+
+
+def test_one_seed_shows_its_wilson_interval():
+    s = results_table.summarize_seeds([_record("lift_ball", rate=0.78)])
+    assert s["mean"] == pytest.approx(0.78)
+    assert s["ci95"] == pytest.approx((0.7176, 0.8318), abs=1e-4)  # Wilson, 156/200
+    assert results_table.format_cell(s) == "78.0 (71.8-83.2)"
+
+
+def test_seeds_give_the_t_interval_of_their_mean_and_the_spread():
+    recs = [_record("lift_ball", seed=i, rate=r) for i, r in enumerate((0.6, 0.7, 0.8))]
+    s = results_table.summarize_seeds(recs)
+    half = 4.303 * 0.1 / math.sqrt(3)  # t(2) * sd / sqrt(n)
+    assert s["mean"] == pytest.approx(0.7)
+    assert s["ci95"] == pytest.approx((0.7 - half, 0.7 + half))
+    assert s["spread"] == pytest.approx((0.6, 0.8))
+    assert "[60.0-80.0]" in results_table.format_cell(s)
+
+
+def test_failed_cells_appear_as_failed_not_hidden():
+    recs = [_record("push_box"), _record("lift_ball", status="failed")]
+    text = results_table.render(recs)
+    row = next(ln for ln in text.splitlines() if ln.startswith("| lift_ball | failed"))
+    assert row.endswith(f"| {paper_results.PPI_MEAN['lift_ball']:.1f} |")
+    mean = next(ln for ln in text.splitlines() if ln.startswith("| mean"))
+    assert "50.0 (1 of 7)" in mean and "80.8" in mean
+
+
+def test_the_mean_row_over_all_seven_tasks():
+    rates = dict(zip(dict(paper_results.TASKS), (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3)))
+    text = results_table.render([_record(t, rate=r) for t, r in rates.items()])
+    mean = next(ln for ln in text.splitlines() if ln.startswith("| mean"))
+    assert mean == "| mean | 60.0 | 80.8 |"
+
+
+def test_readme_section_is_the_generated_one():
+    """The README's Results section is exactly what the committed results files give."""
+    records = list(sweep.iter_records(os.path.join(ROOT, sweep.RESULTS_DIR)))
+    with open(os.path.join(ROOT, "README.md")) as f:
+        readme = f.read()
+    assert results_table.current_section(readme) == results_table.render(records), (
+        "README.md's results section is stale: python -m experiments.results_table --write_readme"
+    )
+
+
+def test_replace_section_keeps_the_rest():
+    text = f"intro\n{results_table.START}\nold\n{results_table.END}\noutro\n"
+    new = results_table.replace_section(text, "new table")
+    assert new == f"intro\n{results_table.START}\nnew table\n{results_table.END}\noutro\n"
+    with pytest.raises(ValueError, match="markers"):
+        results_table.replace_section("no markers", "x")

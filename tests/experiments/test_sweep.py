@@ -1,0 +1,137 @@
+"""experiments.sweep: the grid, what counts as finished, and the results files it writes."""
+
+import json
+import os
+
+import pytest
+
+from experiments import sweep
+
+
+def _args(**kw):
+    parser = sweep.build_parser()
+    argv = []
+    for k, v in kw.items():
+        argv.append(f"--{k}")
+        argv.extend(map(str, v) if isinstance(v, list) else [str(v)])
+    return parser.parse_args(argv)
+
+
+def test_grid_is_task_major_and_all_expands():
+    cells = sweep.parse_cells(_args(tasks=["all"], variants=["ppi", "keyframe"], seeds=[0, 1]))
+    assert len(cells) == 7 * 2 * 2
+    # All cells of a task are adjacent: its demonstrations are made once, then reused.
+    tasks = [c.task for c in cells]
+    assert tasks == sorted(tasks, key=tasks.index)
+    assert [c[1:] for c in cells[:4]] == [("ppi", "cpu", 0), ("ppi", "cpu", 1),
+                                          ("keyframe", "cpu", 0), ("keyframe", "cpu", 1)]
+    assert sweep.result_path("results", cells[0]).endswith(
+        os.path.join("cpu", cells[0].task, "ppi", "seed0.json")
+    )
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        (dict(tasks=["lift_bal"]), "unknown task 'lift_bal'"),
+        (dict(variants=["pp"]), "unknown variant 'pp'"),
+        (dict(preset="huge"), "unknown preset 'huge'"),
+        (dict(episodes=0), "--episodes must be >= 1"),
+        (dict(scene_variants=["dark"]), "unknown variant 'dark'"),
+    ],
+)
+def test_bad_arguments_name_the_problem(kw, message):
+    with pytest.raises(ValueError, match=message):
+        sweep.parse_cells(_args(**kw))
+
+
+def test_cli_error_line_and_exit_2(capsys):
+    assert sweep.main(["--tasks", "nope", "--dry_run"]) == 2
+    assert capsys.readouterr().err.startswith("error: unknown task 'nope'")
+
+
+def test_scene_groups_expand_without_the_default():
+    args = _args(tasks=["lift_ball"], scene_variants=["lighting", "default"])
+    sweep.parse_cells(args)
+    assert args.scene_variants == ["lighting_dark", "lighting_flicker"]
+
+
+def _write(root, cell, status, success=0.5, wall=100.0):
+    sweep.write_json_atomic(
+        sweep.result_path(root, cell),
+        {**cell._asdict(), "status": status, "success_rate": success,
+         "wall_s": {"demos": 0.0, "train": wall, "eval": 0.0}},
+    )  # fmt: skip
+
+
+def test_finished_cells_are_skipped_failed_ones_only_on_retry(tmp_path):
+    root = str(tmp_path)
+    cells = sweep.grid(["lift_ball"], ["ppi"], [0, 1, 2], "cpu")
+    _write(root, cells[0], "done", wall=600.0)
+    _write(root, cells[1], "failed")
+    assert sweep.cells_left(cells, root) == [cells[2]]
+    assert sweep.cells_left(cells, root, retry_failed=True) == cells[1:]
+    # The estimate comes from the finished cells of the preset (failed ones do not count).
+    assert sweep.estimate_cell_s("cpu", root) == pytest.approx(600.0)
+    assert sweep.estimate_cell_s("paper", root) is None
+
+
+def test_dry_run_lists_the_cells_left(tmp_path, capsys):
+    root = str(tmp_path)
+    _write(root, sweep.Cell("lift_ball", "ppi", "cpu", 0), "done", wall=900.0)
+    argv = ["--tasks", "lift_ball", "push_box", "--seeds", "0", "--results", root, "--dry_run"]
+    assert sweep.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "2 cells, 1 finished, 1 left (about 15m00s each, 15m00s in all)" in out
+    assert "cpu/push_box/ppi/seed0" in out and "lift_ball/ppi" not in out.split("\n", 1)[1]
+
+
+def test_corrupt_results_file_is_named(tmp_path):
+    cell = sweep.Cell("lift_ball", "ppi", "cpu", 0)
+    path = sweep.result_path(str(tmp_path), cell)
+    os.makedirs(os.path.dirname(path))
+    with open(path, "w") as f:
+        f.write('{"status": "do')
+    with pytest.raises(ValueError, match="seed0.json: not a valid results file"):
+        sweep.cells_left([cell], str(tmp_path))
+
+
+def test_a_cell_that_raises_keeps_a_failed_file(tmp_path, monkeypatch):
+    from experiments import train as trainer
+
+    def broken_run(config, workdir, **kw):
+        raise RuntimeError(f"expert failed for {config.task}")
+
+    monkeypatch.setattr(trainer, "run", broken_run)
+    cell = sweep.Cell("push_box", "ppi", "cpu", 3)
+    record = sweep.run_cell(cell, episodes=10, results_dir=str(tmp_path), runs_dir=str(tmp_path))
+    with open(sweep.result_path(str(tmp_path), cell)) as f:
+        on_disk = json.load(f)
+    assert on_disk == record
+    assert record["status"] == "failed" and "expert failed for push_box" in record["error"]
+    assert record["seed"] == 3 and record["config_hash"]
+    assert sweep.cells_left([cell], str(tmp_path)) == []
+
+
+def test_cell_config_sets_seed_episodes_and_hash_tells_them_apart():
+    a = sweep.cell_config(sweep.Cell("lift_ball", "ppi", "cpu", 0), 200)
+    b = sweep.cell_config(sweep.Cell("lift_ball", "ppi", "cpu", 1), 200)
+    assert (a.seed, b.seed, a.eval.num_episodes) == (0, 1, 200)
+    assert a.data.path == b.data.path  # one demonstration store per task and cloud size
+    assert sweep.config_hash(a) != sweep.config_hash(b)
+    assert sweep.config_hash(a) == sweep.config_hash(
+        sweep.cell_config(sweep.Cell("lift_ball", "ppi", "cpu", 0), 200)
+    )
+
+
+def test_eval_fields_convert_units():
+    summary = {"num_episodes": 4, "successes": 1, "success_rate": 0.25,
+               "success_ci95": [0.05, 0.7], "final_success_rate": 0.25,
+               "mean_steps_to_success": 40.0, "median_steps_to_success": 40.0,
+               "pointflow_error": 0.012, "keypose_pos_error": 0.03,
+               "keypose_rot_error": 3.141592653589793 / 6}  # fmt: skip
+    fields = sweep.eval_fields(summary)
+    assert fields["pointflow_error_mm"] == pytest.approx(12.0)
+    assert fields["keypose_position_error_mm"] == pytest.approx(30.0)
+    assert fields["keypose_rotation_error_deg"] == pytest.approx(30.0)
+    assert fields["pointflow_error_mm_median"] is None
