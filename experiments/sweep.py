@@ -12,6 +12,8 @@ small JSON file, ``<results>/<preset>/<task>/<variant>/seed<k>.json``
 (:func:`cell_record` lists its fields); ``experiments.results_table`` builds
 the README's tables from these files alone.
 
+Cells share JAX's persistent compilation cache (``<runs>/jax_cache``).
+
 Resuming: a cell whose file says ``done`` is skipped, so rerunning the same
 command continues the grid; a cell interrupted mid-way (Ctrl-C, kill -9)
 resumes training from its last checkpoint and reruns its evaluation. A cell
@@ -23,6 +25,7 @@ run on different machines merge by copying files.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import math
@@ -152,14 +155,22 @@ def machine() -> str:
     return f"{model}, {cores} cores"
 
 
+# Code whose changes can change a cell's numbers.
+CODE_PATHS = ("ppi_jax", "envs_mjx", "experiments")
+
+
+@functools.lru_cache(maxsize=1)
 def commit() -> str:
-    """The checked-out commit, with ``+dirty`` when tracked files differ from it."""
+    """The commit the process started on, with ``+dirty`` when its code (``CODE_PATHS``)
+    differed from it then; taken once, since the code a process runs is the code it
+    imported, whatever is checked out later."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
                               text=True, check=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=here, capture_output=True, text=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                *CODE_PATHS], cwd=os.path.dirname(here), capture_output=True,
+                               text=True).stdout.strip()  # fmt: skip
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("+dirty" if dirty else "")
@@ -319,6 +330,19 @@ def _fmt_s(seconds: float | None) -> str:
     return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
 
 
+def enable_compile_cache(runs_dir: str) -> str:
+    """JAX's persistent compilation cache for the sweep's cells: cells of one preset
+    compile the same training step, and reruns of a task the same rollouts.
+
+    ``$JAX_COMPILATION_CACHE_DIR`` wins when set; otherwise ``<runs>/jax_cache``.
+    """
+    import jax
+
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(runs_dir, "jax_cache")
+    jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))
+    return path
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ppi_jax import presets
 
@@ -389,6 +413,8 @@ def main(argv: list[str] | None = None) -> int:
     from absl import logging
 
     logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO
+    enable_compile_cache(args.runs)
+    print(f"code: {commit()}")
     failures = 0
     for i, cell in enumerate(left, 1):
         print(f"[{i}/{len(left)}] {cell.name}: start", flush=True)
