@@ -36,8 +36,9 @@ the benchmark's episodes:
 
 * physics: ``env.substeps`` ``mjx.step`` calls per control step (the physics part of
   ``env.step``), once per executed env step;
-* rendering: the ray-cast point-cloud observation ``env.step`` makes (4 cameras,
-  ``camera.point_cloud``, plus proprioception), once per executed env step;
+* rendering: the ray-cast point-cloud observation (4 cameras, ``camera.point_cloud``,
+  plus proprioception), once at reset and once before each policy call (the
+  rollout renders the cloud only when the policy reads it, ``envs_mjx.rollout``);
 * policy: the adapter's ``act`` (point subsampling + ``policy.sample``), once per
   policy call, ``ceil(max_steps / replan_every)`` calls;
 * env.step: the whole control step (physics + rendering + grasp / contact / success
@@ -201,14 +202,16 @@ def fitted_normalizer(cfg, states, crop) -> normalize.Normalizer:
 
 
 def episode_counts(env, max_steps: int, replan_every: int) -> dict:
-    """Calls one rollout episode makes (``envs_mjx.rollout`` runs whole periods)."""
+    """Calls one rollout episode makes (``envs_mjx.rollout`` runs whole periods and,
+    with its default ``cloud="replan"``, renders at reset and before each policy call)."""
     executed = min(replan_every, max_steps)
     policy_calls = math.ceil(max_steps / executed)
     env_steps = policy_calls * executed  # overrun steps of the last period are computed
+    lazy = getattr(env, "step_without_cloud", None) is not None
     return {
         "env_steps": env_steps,
         "physics_steps": env_steps * int(getattr(env, "substeps", 1)),
-        "observations": env_steps,
+        "observations": 1 + policy_calls if lazy else env_steps,
         "policy_calls": policy_calls,
     }
 
