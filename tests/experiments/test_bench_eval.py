@@ -54,8 +54,10 @@ def toy_components(env):
     return physics, render
 
 
-def check_report(results: dict, num_episodes: int, max_steps: int, batch: int) -> dict:
-    """Fields present and consistent with each other; returns the row."""
+def check_report(results: dict, num_episodes: int, max_steps: int, batch: int,
+                 lazy: bool = False) -> dict:  # fmt: skip
+    """Fields present and consistent with each other; returns the row. ``lazy``: the env
+    renders only at reset and before policy calls (``step_without_cloud``)."""
     env = results["environment"]
     assert env["backend"] == "cpu" and env["jax"] == jax.__version__
     (row,) = results["rows"]
@@ -67,7 +69,8 @@ def check_report(results: dict, num_episodes: int, max_steps: int, batch: int) -
     )
     n = row["per_episode"]
     assert n["policy_calls"] == math.ceil(max_steps / 10)
-    assert n["env_steps"] == n["observations"] == min(10, max_steps) * n["policy_calls"]
+    assert n["env_steps"] == min(10, max_steps) * n["policy_calls"]
+    assert n["observations"] == (1 + n["policy_calls"] if lazy else n["env_steps"])
     assert row["num_batches"] == math.ceil(num_episodes / batch)
     # The throughput is the measured wall time, not something else.
     assert row["wall_s"] > 0 and row["compile_s"] >= 0
@@ -106,7 +109,7 @@ def use_toy_env() -> None:
 
 # A child process, so that XLA's CPU backend can skip most of its LLVM optimisation
 # (jax_disable_most_optimizations: two thirds of the compile time, which is nearly
-# all of this test) without changing the compilations of the test session.
+# all of this test) without changing the compilations of the rest of the test run.
 DRIVER = """
 import sys
 sys.path[:0] = {paths!r}
@@ -152,5 +155,16 @@ def test_main_cpu_preset_on_lift_tray(tmp_path):
     assert bench_eval.main(flags) == 0
     with open(out) as f:
         results = json.load(f)
-    row = check_report(results, 2, 4, 2)
+    row = check_report(results, 2, 4, 2, lazy=True)
     assert row["per_episode"]["physics_steps"] == 4 * 20  # 20 substeps per control step
+
+
+def test_renders_are_counted_per_policy_call_for_lazy_envs():
+    """An env with ``step_without_cloud`` renders at reset and before each policy call."""
+    from types import SimpleNamespace
+
+    every = SimpleNamespace(substeps=20)
+    lazy = SimpleNamespace(substeps=20, step_without_cloud=lambda s, a: s)
+    assert bench_eval.episode_counts(every, 90, 10)["observations"] == 90
+    n = bench_eval.episode_counts(lazy, 90, 10)
+    assert (n["observations"], n["policy_calls"], n["physics_steps"]) == (10, 9, 1800)
