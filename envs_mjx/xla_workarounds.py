@@ -5,7 +5,7 @@ batched rollout here: all threads wait on futexes and the call never returns, mo
 at larger batch (on the 2-core dev machine the first call at batch 256 hung every time).
 The hang goes away with XLA's concurrency-optimised CPU scheduler turned off (the HLO
 schedule that lets independent thunks run in parallel), or with the process pinned to one
-core; the other CPU flags tried did not help (README "Known issues" and
+core; the other CPU flags tried did not help (docs/known_issues.md and
 ``tests/envs_mjx/test_regression_scan_vmap.py`` have the measurements).
 
 `apply()` (called when ``envs_mjx`` is imported) appends that flag to ``XLA_FLAGS`` for

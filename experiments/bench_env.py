@@ -34,6 +34,7 @@ import sys
 import time
 from collections.abc import Callable
 
+import envs_mjx  # noqa: F401  (first: its XLA flags, and mujoco.mjx imported quietly)
 import jax
 import mujoco
 import mujoco.rollout

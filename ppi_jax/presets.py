@@ -139,7 +139,7 @@ def _base() -> ml_collections.ConfigDict:
     # num_layers iterations; 0 (or >= num_layers) unrolls the stack into straight-line code
     # (same parameters). Unrolled: paper DDIM 20 at batch 1 on an H100 34.8 ms instead of
     # 38.7 ms (compile 25.4 s vs 24.8 s); paper loss-gradient compile on the 2-core CPU
-    # 22.2 s vs 20.6 s (README, session 5).
+    # 22.2 s vs 20.6 s (docs/benchmarks.md).
     c.layer_scan_unroll = 0
     c.num_cross_layers = 2
     c.num_stage_layers = 4
@@ -149,7 +149,8 @@ def _base() -> ml_collections.ConfigDict:
     c.attention_implementation = ""
     # Farthest point sampling: "xla" (a loop of small kernels), "pallas" (one GPU kernel per
     # cloud, ppi_jax.fps_pallas) or "auto" (pallas on a GPU, else xla); same indices. On an
-    # H100 the kernel is 3.4-5.2x faster than the loop (README, experiments/bench_fps.py).
+    # H100 the kernel is 3.4-5.2x faster than the loop (docs/benchmarks.md,
+    # experiments/bench_fps.py).
     c.fps_implementation = "auto"
     c.diffusion = ml_collections.ConfigDict(
         dict(
@@ -217,7 +218,7 @@ def model_config(preset: str = "paper", variant: str = "ppi") -> ml_collections.
         c.num_head_layers = 1
         c.pointflow_head_layers = 1
         # Tuned for 2 CPU cores (the authors' choice in brackets):
-        # GELU [ReLU]: with ReLU the pointflow head's hidden layer died within ~100 steps at
+        # GELU [ReLU]: with ReLU the pointflow head's hidden layer dies within ~100 steps at
         # this preset's learning rate 1e-3 (model.MLP).
         c.mlp_activation = "gelu"
         # The compact form [the authors' form]: in the 2400-step CPU default run (lift_ball,

@@ -1,28 +1,29 @@
 #!/usr/bin/env bash
-# GPU measurements of issues 2, 3 and 5 as named steps, run in the order given:
+# GPU measurements (env throughput, training step, batch-1 latency) as named steps, run in
+# the order given:
 #   run(command="bash benchmarks/scripts/gpu.sh env_default train", carry=[".whl"], timeout_s=590)
 # gpu_one.sh, gpu_env.sh and gpu_pending.sh run fixed lists of these steps (one device call
 # of < 10 min each). Every step has its own timeout (seconds, in brackets below) and writes
 # its output under $OUT before the next starts, so a call cut short returns what finished.
 #
-# issue 3, lift_tray at batch 4096:
+# env throughput, lift_tray at batch 4096:
 #   env_default [170]     the default (contact cap 48, envs_mjx.raycast cameras) in full
 #   env_nocap [70]        physics without the contact cap
-#   env_obs_mjxray [70]   the observation with one mjx.ray per ray (the caster before session 8)
+#   env_obs_mjxray [70]   the observation with one mjx.ray per ray (env option ray_caster=mjx)
 #   env_ls4 [70]          physics with line search 4
 #   env_fast [70]         physics with line search 4, 3 Newton iterations, 32 contact rows
 #                         (the expert still succeeds on 256/256 seeds with it on the CPU)
 #   expert [130]          the lift_tray expert, 256 episodes at batch 256
 #   profile_env [200]     where physics and control steps spend their time, by MJX source line
-# issue 5:
+# training step:
 #   pointnet_ops [90]     the PointNet++ gather gradients alone, bfloat16 vs float32 scatter-add
-#   train [220]           the paper train step, float32 gather gradient (default since session 6)
-#   train_native [220]    the same with the native gather gradient (371.3 samples/s in session 6)
-# issue 2 (batch 1 is launch-bound): CUDA graphs over the sampler's while loop too
+#   train [220]           the paper train step, float32 gather gradient (the default)
+#   train_native [220]    the same with the native gather gradient (371.3 samples/s at cbe072d)
+# batch-1 latency (launch-bound): CUDA graphs over the sampler's while loop too
 #   infer [3 x 50]        simple DDIM 5: default command buffers, also over WHILE and
 #                         CONDITIONAL, and command buffers off
 #   infer_all [3 x 110]   simple DDIM 5 and paper DDIM 20, also with min graph size 1
-#   infer_ab [4 x 90]     simple DDIM 5 and paper DDIM 20 with the code in .baseline/ (an older
+#   infer_ab [4 x 90]     simple DDIM 5 and paper DDIM 20 with the code in .baseline/ (another
 #                         commit's ppi_jax, experiments, envs_mjx: `git archive REV ppi_jax
 #                         experiments envs_mjx | tar -x -C .baseline`; carry it) and with this
 #                         tree, alternating, twice (AB_ROUNDS=1: once); outputs

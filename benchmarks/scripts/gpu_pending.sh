@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# GPU measurements still owed (issues 5, 2, 3) in two device calls of < 10 min each
-# (steps of gpu.sh):
+# The training step with either gather gradient (train), then the batch-1 latency and env
+# profiles (infer), in two device calls of < 10 min each (steps of gpu.sh):
 #   run(command="bash benchmarks/scripts/gpu_pending.sh train", carry=[".whl"], timeout_s=590)
 #   run(command="bash benchmarks/scripts/gpu_pending.sh infer", carry=[".whl"], timeout_s=590)
 case ${1:-train} in

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The cpu default recipe over initialisations and recipe variants (issue 5), one device call:
+# The cpu default recipe over initialisations and recipe variants, one device call:
 #   run(command="bash benchmarks/scripts/gpu_seed_sweep.sh 's0=--config.seed=0' 's1=--config.seed=1'",
 #       carry=[".whl"], timeout_s=590)
 # Each argument is NAME=FLAGS (flags for `python -m experiments.train`). The demonstrations are

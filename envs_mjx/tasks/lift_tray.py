@@ -41,7 +41,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.max_episode_steps = 90
     # MJX constraint rows for the 48 most penetrating of the scene's 122 candidate contacts
     # (the expert never has more than 24 at a control step): 1.4-1.5x the physics steps/s on
-    # CPU, expert 256/256 as without the cap (README "The benchmark"); 0 restores all slots.
+    # CPU, expert 256/256 as without the cap (docs/envs.md, "Collisions"); 0 restores all slots.
     c.max_contact_points = 48
     c.plate_half = (0.10, 0.22, 0.006)  # x depth, y width (handles included), thickness
     c.inner_half_y = 0.15  # rims enclose |y| <= inner_half_y

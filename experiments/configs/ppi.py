@@ -164,8 +164,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.demos.num_episodes = 64
         c.train.update(
             batch_size=32,
-            # 2400 steps (was 1600 until session 6, whose model change trains a third
-            # faster on CPU): 1600 steps gave 43.8 % (14/32) there, below the 50 % aim.
+            # 2400 steps: 1600 give 43.8 % (14/32), below the 50 % aim; the pose heads'
+            # last layer on the arm tokens only makes a CPU step about a third cheaper.
             num_steps=2400,
             learning_rate=1e-3,
             warmup_steps=100,
@@ -176,13 +176,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             # closed-loop success fell as training went on (in-training success of seed 0,
             # 32 episodes, at steps 400..2400: 53/62/38/31/44/34 %) while the validation loss
             # kept falling: the policy extrapolated its own proprio ("copycat"). With it:
-            # 72/78/66/84/91/81 % (ppi_jax.augment; README "Training").
+            # 72/78/66/84/91/81 % (ppi_jax.augment; docs/training.md).
             proprio_noise=0.02,
         )
         # Keyframes padded by bisecting the largest gaps [the authors' linspace]: the
         # compact model's measured recipe (docs/cpu_form_runs.json).
         c.data.keyframe_padding = "bisect"
-        # 64 episodes (one batch; CPU rollout batches stay <= 64, README Known issues):
+        # 64 episodes (one batch; CPU rollout batches stay <= 64, docs/known_issues.md):
         # a 95 % interval of about +-12 points instead of +-16.
         c.eval.update(num_episodes=64, replan_every=8)
     else:

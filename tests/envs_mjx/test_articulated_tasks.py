@@ -67,7 +67,7 @@ def test_scene_info_describes_articulated_objects(drawer_env, laptop_env):
     assert si.grasp_eq.shape == (2, 4)
     lsi = laptop_env.scene
     assert lsi.task_joint_names == (pick_laptop.HINGE,) and laptop_env.n_objects == 1
-    # Tasks with loose objects only keep the old description.
+    # Tasks with loose objects only have no task joints.
     assert registry.load("lift_ball", **SMALL_OBS).scene.task_joint_names == ()
 
 

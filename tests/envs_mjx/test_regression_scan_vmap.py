@@ -10,7 +10,7 @@ steps per call, compiled once, executed repeatedly):
 * jax 0.10.0: hung in call 13 at batch 256;
 * jax 0.10.1: 150 calls fine at batch 64; hung in call 16 at batch 128, and
   within 4-16 calls at batch 256 (also with --xla_cpu_use_xnnpack=false,
-  --xla_cpu_multi_thread_eigen=false or synchronous dispatch); in session 8
+  --xla_cpu_multi_thread_eigen=false or synchronous dispatch); in another series of runs
   the first call at batch 256 hung in every try (also with YNNPACK fusions
   off or any --xla_cpu_small_while_loop_byte_threshold);
 * jax 0.10.1 with --xla_cpu_enable_concurrency_optimized_scheduler=false:
@@ -21,9 +21,9 @@ steps per call, compiled once, executed repeatedly):
 ``envs_mjx`` sets that flag when imported (``envs_mjx.xla_workarounds``), so the
 script below imports it first, like every entry point, and runs without the
 flag in its environment: the test checks the workaround as shipped. pyproject
-still excludes 0.10.2 (reported hanging at batch >= 64 elsewhere). Each case
+excludes 0.10.2 (reported hanging at batch >= 64 elsewhere). Each case
 runs in a subprocess with a time limit, so a hang fails the test instead of
-freezing the session.
+freezing the test run.
 """
 
 from __future__ import annotations

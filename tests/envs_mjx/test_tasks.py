@@ -121,7 +121,7 @@ def test_interface_shapes(name):
 # tasks' rollouts (65-80 s each) only under `pytest -m slow tests/envs_mjx/test_tasks.py`,
 # to keep CI under 25 minutes. Their success rules and scenes have cheap tests of their own
 # (test_free_object_tasks.py, test_articulated_tasks.py), and the experts' success on 256
-# seeds is measured through the harness (README).
+# seeds is measured through the harness (README, docs/envs.md).
 FAST_EXPERT_TASKS = ("lift_ball",)
 EXPERT_CASES = [
     name if name in FAST_EXPERT_TASKS else pytest.param(name, marks=pytest.mark.slow)

@@ -58,7 +58,7 @@ def test_report_row_passes_only_within_tolerance():
     reason="needs torch and PPI_AUTHORS=<checkout of OpenRobotLab/PPI>",
 )
 def test_parity_with_the_authors_code():
-    # Small clouds keep it to a few minutes; the README's table is the paper-size run.
+    # Small clouds keep it to a few minutes; docs/parity.md's table is the paper-size run.
     report = parity.run(AUTHORS, num_points=512, num_scene=64, num_query=50)
     failed = [r["name"] for r in report["rows"] if r["passed"] is False]
     assert not failed, failed
