@@ -263,6 +263,30 @@ def write_json_atomic(path: str, record: dict) -> None:
     os.replace(tmp, path)
 
 
+def train_wall_s(workdir: str) -> float:
+    """Training wall time of a run over all its processes, from ``metrics.jsonl``.
+
+    Each process's train records carry its own elapsed ``wall_s``; a resumed run
+    starts again from ~0, so the total is the sum of each process's last value.
+    """
+    path = os.path.join(workdir, "metrics.jsonl")
+    total, last = 0.0, 0.0
+    if not os.path.isfile(path):
+        return 0.0
+    with open(path) as f:
+        for line in f:
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if record.get("split") != "train" or "wall_s" not in record:
+                continue
+            if record["wall_s"] < last:  # a new process
+                total += last
+            last = float(record["wall_s"])
+    return total + last
+
+
 def scene_seed(config) -> int:
     """Evaluation seed of the generalisation scenes: apart from training's and the default's."""
     return int(config.eval.seed) + 1000
@@ -306,7 +330,8 @@ def run_cell(cell: Cell, *, episodes: int, results_dir: str, runs_dir: str,
         config = cell_config(cell, episodes)
         workdir = run_dir(runs_dir, cell)
         out = trainer.run(config, workdir, do_eval=True, log=lambda m: log(f"  {m}"))
-        wall = {"demos": out["demos_s"], "train": out["train_s"],
+        # A resumed cell's training ran partly in earlier processes: count those too.
+        wall = {"demos": out["demos_s"], "train": max(out["train_s"], train_wall_s(workdir)),
                 "eval": out["eval"]["wall_s"]}  # fmt: skip
         scene_start = time.perf_counter()
         scene = evaluate_scenes(config, workdir, scene_variants, scene_episodes or episodes, log)

@@ -135,3 +135,15 @@ def test_eval_fields_convert_units():
     assert fields["keypose_position_error_mm"] == pytest.approx(30.0)
     assert fields["keypose_rotation_error_deg"] == pytest.approx(30.0)
     assert fields["pointflow_error_mm_median"] is None
+
+
+def test_train_wall_time_adds_up_the_processes_of_a_resumed_run(tmp_path):
+    lines = [{"split": "train", "step": 50, "wall_s": 60.0},
+             {"split": "val", "step": 50, "val_loss": 1.0},
+             {"split": "train", "step": 100, "wall_s": 110.0},  # killed after this
+             {"split": "train", "step": 150, "wall_s": 40.0},  # resumed: its own clock
+             {"split": "train", "step": 200, "wall_s": 90.0}]  # fmt: skip
+    with open(tmp_path / "metrics.jsonl", "w") as f:
+        f.write("\n".join(json.dumps(r) for r in lines) + "\n")
+    assert sweep.train_wall_s(str(tmp_path)) == pytest.approx(200.0)
+    assert sweep.train_wall_s(str(tmp_path / "missing")) == 0.0
