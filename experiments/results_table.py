@@ -208,11 +208,13 @@ def plot(records, path: str = CHART) -> str | None:
     xs = range(len(tasks))
     for i, preset in enumerate(presets):
         heights, lows, highs = [], [], []
-        for t in tasks:
+        for j, t in enumerate(tasks):
             recs = by_preset[preset].get((t, "ppi"))
             s = summarize_seeds(recs) if recs else None
-            if s is None or s["status"] == "failed":
+            if s is None or s["status"] == "failed":  # no bar, a word instead of a 0 %
                 heights.append(0.0), lows.append(0.0), highs.append(0.0)
+                ax.text(j + i * width, 1, "not run" if s is None else "failed", rotation=90,
+                        ha="center", va="bottom", fontsize=7)  # fmt: skip
                 continue
             heights.append(100 * s["mean"])
             lows.append(100 * (s["mean"] - s["ci95"][0]))
@@ -225,7 +227,8 @@ def plot(records, path: str = CHART) -> str | None:
     ax.set_xticklabels([short for _, short in paper_results.TASKS])
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(presets) + 1, fontsize=8,
+              frameon=False)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=110)
