@@ -6,11 +6,18 @@ extrapolating the hand's own motion instead of reading the scene; closed loop, w
 small errors move the hand off the demonstrated states, that shortcut compounds ("copycat"
 behaviour). Noisy proprio makes the scene the reliable cue. Quaternions and openness stay
 exact.
+
+``jitter_colors``: per-observation hue rotation and brightness, and per-point noise, on
+the colour features. The point features are raw RGB, so a darker scene scales every
+feature (a 0.45x light takes the ball's red from 0.59 to 0.27,
+``experiments.variant_points``) and a recoloured object moves its features to where no
+training point was; training on jittered colours makes neither new.
 """
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 
 def perturb_proprio(batch: dict, key: jax.Array, std: float) -> dict:
@@ -30,3 +37,57 @@ def perturb_proprio(batch: dict, key: jax.Array, std: float) -> dict:
     proprio = batch["proprio"]
     noise = std * jax.random.normal(key, proprio.shape[:-1] + (3,), proprio.dtype)
     return {**batch, "proprio": proprio.at[..., :3].add(noise)}
+
+
+def hue_rotation(angle: jax.Array) -> jax.Array:
+    """(...,) angles (rad) -> (..., 3, 3) rotations of RGB space about the grey axis.
+
+    Rotating a colour about (1, 1, 1)/sqrt(3) turns its hue by ``angle`` and keeps its
+    brightness (the mean of R, G, B) and its distance from grey: red goes through
+    yellow, green, cyan, blue and magenta back to red over one turn; greys stay.
+    """
+    cos, sin = jnp.cos(angle)[..., None, None], jnp.sin(angle)[..., None, None]
+    axis = jnp.full((3,), 1.0 / jnp.sqrt(3.0), jnp.float32)
+    outer = jnp.outer(axis, axis)
+    cross = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
+                       [-axis[1], axis[0], 0.0]])  # fmt: skip
+    return cos * jnp.eye(3) + sin * cross + (1.0 - cos) * outer
+
+
+def jitter_colors(
+    batch: dict, key: jax.Array, brightness: tuple[float, float] = (1.0, 1.0),
+    max_hue: float = 0.0, point_std: float = 0.0,
+) -> dict:  # fmt: skip
+    """``batch`` with its point colours changed per sample (one scene, one light).
+
+    Per sample (one observation): a hue rotation by U(-max_hue, max_hue) rad
+    (:func:`hue_rotation`), then a brightness factor U(*brightness) on every point;
+    then per point N(0, point_std^2) per channel; clipped to [0, 1]. The defaults
+    return ``batch`` itself.
+
+    Args:
+      batch: training batch with ``features`` (B, N, 3) colours in [0, 1].
+      key: PRNG key.
+      brightness: (lo, hi) range of the factor, 0 < lo <= hi.
+      max_hue: largest hue rotation (rad), >= 0.
+      point_std: per-point colour noise, >= 0.
+    """
+    lo, hi = float(brightness[0]), float(brightness[1])
+    if not 0.0 < lo <= hi:
+        raise ValueError(f"brightness range must satisfy 0 < lo <= hi, got {brightness}")
+    if max_hue < 0 or point_std < 0:
+        raise ValueError(f"max_hue and point_std must be >= 0, got {max_hue}, {point_std}")
+    if lo == hi == 1.0 and max_hue == 0 and point_std == 0:
+        return batch
+    colors = batch["features"]
+    if colors.shape[-1] != 3:
+        raise ValueError(f"colour jitter needs 3-channel colour features, got {colors.shape}")
+    b = colors.shape[0]
+    hue_key, light_key, noise_key = jax.random.split(key, 3)
+    angle = jax.random.uniform(hue_key, (b,), colors.dtype, -max_hue, max_hue)
+    factor = jax.random.uniform(light_key, (b, 1, 1), colors.dtype, lo, hi)
+    colors = jnp.einsum("bij,bnj->bni", hue_rotation(angle).astype(colors.dtype), colors)
+    colors = colors * factor
+    if point_std:
+        colors = colors + point_std * jax.random.normal(noise_key, colors.shape, colors.dtype)
+    return {**batch, "features": jnp.clip(colors, 0.0, 1.0)}

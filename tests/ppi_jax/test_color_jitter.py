@@ -1,0 +1,66 @@
+"""Colour jitter: hue rotations about the grey axis, per-sample light, the identity default."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ppi_jax import augment
+
+
+def _batch(b=4, n=64, seed=0):
+    colors = jax.random.uniform(jax.random.PRNGKey(seed), (b, n, 3))
+    return {"features": colors, "points": jnp.zeros((b, n, 3))}
+
+
+def test_hue_rotation_is_a_rotation_that_keeps_grey_and_brightness():
+    r = np.asarray(augment.hue_rotation(jnp.array(0.7)))
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-6)
+    grey = np.array([0.3, 0.3, 0.3])
+    np.testing.assert_allclose(r @ grey, grey, atol=1e-6)
+    red = np.array([0.9, 0.1, 0.1])
+    assert (r @ red).mean() == pytest.approx(red.mean(), abs=1e-6)
+
+
+def test_a_third_of_a_turn_maps_red_to_green_and_a_turn_is_identity():
+    red = jnp.array([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(augment.hue_rotation(jnp.array(2 * np.pi / 3)) @ red,
+                               [0.0, 1.0, 0.0], atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(augment.hue_rotation(jnp.array(2 * np.pi)), np.eye(3), atol=1e-6)
+
+
+def test_defaults_return_the_batch_itself():
+    batch = _batch()
+    assert augment.jitter_colors(batch, jax.random.PRNGKey(1)) is batch
+
+
+def test_brightness_scales_each_sample_by_one_factor_in_range():
+    batch = _batch()
+    out = augment.jitter_colors(batch, jax.random.PRNGKey(1), brightness=(0.3, 0.6))
+    ratio = np.asarray(out["features"] / batch["features"])  # no clipping: factors < 1
+    per_sample = ratio.reshape(4, -1)
+    np.testing.assert_allclose(per_sample, np.broadcast_to(per_sample[:, :1], per_sample.shape),
+                               rtol=1e-5)  # one factor per sample
+    assert np.all((per_sample[:, 0] >= 0.3) & (per_sample[:, 0] <= 0.6))
+    assert len(np.unique(np.round(per_sample[:, 0], 5))) == 4  # drawn per sample
+    assert out["points"] is batch["points"]
+
+
+def test_hue_jitter_keeps_brightness_and_stays_in_range():
+    batch = _batch()
+    out = augment.jitter_colors(batch, jax.random.PRNGKey(2), max_hue=np.pi, point_std=0.02)
+    f = np.asarray(out["features"])
+    assert f.min() >= 0.0 and f.max() <= 1.0
+    assert not np.allclose(f, batch["features"])
+    # Without clipping and point noise, a hue rotation keeps each point's brightness.
+    plain = augment.jitter_colors(batch, jax.random.PRNGKey(2), max_hue=0.2)
+    np.testing.assert_allclose(np.asarray(plain["features"]).mean(-1),
+                               np.asarray(batch["features"]).mean(-1), atol=0.02)  # fmt: skip
+
+
+@pytest.mark.parametrize("kw", [dict(brightness=(0.0, 1.0)), dict(brightness=(0.8, 0.5)),
+                                dict(max_hue=-0.1), dict(point_std=-1.0)])  # fmt: skip
+def test_bad_settings_are_refused(kw):
+    with pytest.raises(ValueError):
+        augment.jitter_colors(_batch(), jax.random.PRNGKey(0), **kw)
