@@ -5,6 +5,11 @@ functions: ``reset(key) -> State``, ``step(state, action) -> State`` and
 ``expert_plan(state) -> (max_episode_steps, 2, 8)``. Nothing in it mutates; batching is
 ``jax.vmap`` (see `vmap_env`), episode limits are a wrapper (`episode_limit`).
 
+Those functions are this module's `reset`, `step`, `step_without_cloud`, `with_cloud`,
+`observe` and `expert_plan`, each taking an `EnvContext` first: the static pieces of one env
+(models, scene indices, config, camera rays, ...), which `make_env` builds once and binds with
+``functools.partial``.
+
 One control step (``control_dt``) is:
   1. clamp the action (target grasp-point poses + openness) to the reachable box;
   2. update the grasp welds from the contacts of the current state and the commanded openness
@@ -18,6 +23,7 @@ One control step (``control_dt``) is:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -29,7 +35,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs_mjx import camera, raycast, robot, scene, variants
+from envs_mjx import camera, quaternions, raycast, robot, scene, variants
 
 # Contacts closer than this count as touching (m); MJX keeps every candidate pair with its
 # signed distance, so "in contact" is a threshold on that distance.
@@ -171,65 +177,13 @@ class Env:
 # Small pure pieces.
 
 
-def quat_mul_wxyz(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Hamilton product of wxyz quaternions, (..., 4) x (..., 4) -> (..., 4)."""
-    aw, ax, ay, az = jnp.moveaxis(a, -1, 0)
-    bw, bx, by, bz = jnp.moveaxis(b, -1, 0)
-    return jnp.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
-def quat_conj_wxyz(q: jax.Array) -> jax.Array:
-    """Conjugate (inverse of a unit quaternion), wxyz."""
-    return q * jnp.array([1.0, -1.0, -1.0, -1.0])
-
-
-def nlerp_wxyz(q0: jax.Array, q1: jax.Array, t: jax.Array) -> jax.Array:
-    """Normalised linear interpolation along the shorter arc; t in [0, 1]."""
-    q1 = jnp.where(jnp.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
-    q = (1.0 - t) * q0 + t * q1
-    return q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-9)
-
-
-def mat_to_quat_wxyz(mat: jax.Array) -> jax.Array:
-    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) wxyz, w >= 0.
-
-    Uses the branch-free "largest diagonal" construction: all four candidate quaternions are
-    formed and the best-conditioned one is selected, so it is exact for every rotation.
-    """
-    m00, m11, m22 = mat[..., 0, 0], mat[..., 1, 1], mat[..., 2, 2]
-    m01, m02, m10 = mat[..., 0, 1], mat[..., 0, 2], mat[..., 1, 0]
-    m12, m20, m21 = mat[..., 1, 2], mat[..., 2, 0], mat[..., 2, 1]
-    cands = jnp.stack(
-        [
-            jnp.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
-            jnp.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
-            jnp.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
-            jnp.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
-        ],
-        axis=-2,
-    )  # (..., 4 candidates, 4)
-    traces = jnp.stack([m00 + m11 + m22, m00, m11, m22], -1)
-    best = jnp.argmax(traces, axis=-1)
-    q = jnp.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
-    q = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-    return jnp.where(q[..., :1] < 0, -q, q)
-
-
 def object_poses(si: scene.SceneInfo, data: mjx.Data) -> jax.Array:
     """(n_obj, 7) [x, y, z, qx, qy, qz, qw] of every task object's body (world frame).
 
     For a moving part of an articulated object (a drawer) this is the part's own body pose.
     """
     pos = data.xpos[si.object_body]
-    quat = robot.wxyz_to_xyzw(data.xquat[si.object_body])
+    quat = quaternions.wxyz_to_xyzw(data.xquat[si.object_body])
     return jnp.concatenate([pos, quat], axis=-1)
 
 
@@ -259,7 +213,7 @@ def carry_mocap_children(model: mjx.Model, data: mjx.Data, bodies: np.ndarray) -
 def proprio(si: scene.SceneInfo, data: mjx.Data) -> jax.Array:
     """(2, 8) per arm grasp point [xyz, quat xyzw, openness in [0, 1]]."""
     pos = data.site_xpos[si.tcp_site]
-    quat = robot.wxyz_to_xyzw(mat_to_quat_wxyz(data.site_xmat[si.tcp_site]))
+    quat = quaternions.wxyz_to_xyzw(quaternions.mat_to_quat_wxyz(data.site_xmat[si.tcp_site]))
     opening = data.qpos[si.arm_qpos_adr[:, 7]] / robot.FINGER_TRAVEL
     return jnp.concatenate([pos, quat, jnp.clip(opening, 0.0, 1.0)[:, None]], axis=-1)
 
@@ -361,7 +315,7 @@ def grasp_weld_rows(si: scene.SceneInfo, data: mjx.Data) -> jax.Array:
     p_o = data.xpos[si.object_body][None]  # (1, n, 3)
     q_o = data.xquat[si.object_body][None]
     anchor = jnp.einsum("...ji,...j->...i", r_h, p_o - p_h)  # R_h^T (p_o - p_h)
-    relpose = quat_mul_wxyz(quat_conj_wxyz(q_h), q_o)
+    relpose = quaternions.quat_mul_wxyz(quaternions.quat_conj_wxyz(q_h), q_o)
     shape = anchor.shape[:2]
     return jnp.concatenate(
         [
@@ -431,8 +385,53 @@ def _check_config(config: ml_collections.ConfigDict) -> int:
     return substeps
 
 
-def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
-    """Compiles the scene of ``task`` and returns its env (see the module docstring)."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class EnvContext:
+    """The static pieces of one env that reset / step / observe read, built once by `make_env`.
+
+    Nothing in it changes after construction; the env's functions are the module-level
+    functions below with a context bound as their first argument.
+
+    Attributes:
+      task: the task definition.
+      config: the locked env config (sizes already scaled by the variant).
+      variant: the generalisation variant (`envs_mjx.variants`).
+      mj_model: the compiled scene (C MuJoCo).
+      mjx_model: the same on the device.
+      si: the scene's indices (`scene.SceneInfo`).
+      roles: per-geom role tables for reading contacts (`geom_roles`).
+      substeps: physics steps per control step.
+      distractor_ids: (k,) mocap ids of the variant's distractors.
+      task_mocap_ids: (m,) mocap ids of the task's own mocap bodies (placed by ``task.mocap``).
+      carriers: mocap bodies carrying child bodies (`mocap_parents`).
+      cameras: the cameras of the observation.
+      ray_origins, ray_dirs: their rays (`camera.stack_rays`).
+      reach_lo, reach_hi: (2, 3) reachable box per arm, the action clamp.
+      crop_lo, crop_hi: (3,) point-cloud crop box.
+    """
+
+    task: TaskDef
+    config: ml_collections.ConfigDict
+    variant: variants.Variant
+    mj_model: mujoco.MjModel
+    mjx_model: mjx.Model
+    si: scene.SceneInfo
+    roles: GeomRoles
+    substeps: int
+    distractor_ids: np.ndarray
+    task_mocap_ids: np.ndarray
+    carriers: np.ndarray
+    cameras: tuple[camera.CameraSpec, ...]
+    ray_origins: jax.Array
+    ray_dirs: jax.Array
+    reach_lo: jax.Array
+    reach_hi: jax.Array
+    crop_lo: tuple[float, float, float]
+    crop_hi: tuple[float, float, float]
+
+
+def make_context(task: TaskDef, config: ml_collections.ConfigDict) -> EnvContext:
+    """Compiles the scene of ``task`` under ``config`` (variant applied) into its context."""
     variant = variants.get(config.get("variant", variants.DEFAULT))
     config = variants.scaled_config(config, task.size_keys, variant)
     config.lock()
@@ -454,7 +453,6 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
     if variant.object_rgb is not None:
         variants.recolor(mj_model, si.geom_segment, 3 + task.tracked_object, variant.object_rgb)
     mjx_model = mjx.put_model(mj_model)
-    roles = geom_roles(mj_model, si)
     distractor_ids = np.array(
         [
             mj_model.body_mocapid[mj_model.body(f"{variants.DISTRACTOR_PREFIX}{i}").id]
@@ -465,225 +463,345 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
     task_mocap_ids = np.setdiff1d(
         np.arange(mj_model.nmocap), np.concatenate([si.mocap_id, distractor_ids])
     )
-    carriers = mocap_parents(mj_model)
     if task_mocap_ids.size and task.mocap is None:
         raise ValueError(f"task {task.name!r} adds mocap bodies but defines no mocap placement")
     cams = scene.default_cameras(config.camera_width, config.camera_height)
     ray_origins, ray_dirs = camera.stack_rays(cams)
-    n = si.n_objects
-    grasp_eq_flat = si.grasp_eq.reshape(-1)
-    lo, hi = jnp.asarray(si.reach_lo), jnp.asarray(si.reach_hi)
-    crop_lo, crop_hi = tuple(config.crop_lo), tuple(config.crop_hi)
-
-    def observe_cloud(data: mjx.Data, key: jax.Array) -> dict:
-        """The ray-cast part of the observation: ``points``, ``colors``, ``segment``."""
-        light = {}
-        if variant.brightness != 1.0 or variant.flicker is not None:
-            light["brightness"] = variants.brightness(variant, jax.random.fold_in(key, 1))
-        cloud = camera.point_cloud(
-            mjx_model,
-            data,
-            ray_origins,
-            ray_dirs,
-            key,
-            num_points=config.num_points,
-            crop_lo=crop_lo,
-            crop_hi=crop_hi,
-            geom_segment=si.geom_segment,
-            caster=config.ray_caster,
-            **light,
-        )
-        return {name: cloud[name] for name in CLOUD_KEYS}
-
-    def observe_body(data: mjx.Data) -> dict:
-        """The cheap part of the observation: hand poses, joint positions and velocities."""
-        return {
-            "proprio": proprio(si, data),
-            "joint_pos": data.qpos[si.arm_qpos_adr.reshape(-1)],
-            "joint_vel": data.qvel[si.arm_dof_adr.reshape(-1)],
-        }
-
-    def observe(data: mjx.Data, key: jax.Array) -> dict:
-        return {**observe_cloud(data, key), **observe_body(data)}
-
-    def with_cloud(state: State) -> State:
-        return state.replace(
-            obs={**state.obs, **observe_cloud(state.data, state.info["obs_key"])}
-        )
-
-    def evaluate(data: mjx.Data, info: dict) -> tuple[dict, jax.Array]:
-        touch = contact_summary(si, roles, data)
-        success = task.success(config, si, data, info, touch)
-        metrics = {
-            "success": success.astype(jnp.float32),
-            "table_contacts": touch["table_contacts"],
-        }
-        return metrics, success
-
-    def reset(key: jax.Array) -> State:
-        init_key, instr_key, obs_key, next_key = jax.random.split(key, 4)
-        object_qpos, extra = task.init(init_key, config)
-        qpos = jnp.asarray(si.home_qpos, jnp.float32)
-        free = si.free_objects
-        if object_qpos.shape != (free.size, 7):
-            raise ValueError(
-                f"task {task.name!r}: init must return ({free.size}, 7) qpos for its free "
-                f"objects, got {object_qpos.shape}"
-            )
-        for row, j in enumerate(free):  # static loop over a handful of objects
-            adr = int(si.object_qpos_adr[j])
-            qpos = qpos.at[adr : adr + 7].set(object_qpos[row])
-        if task.joint_qpos is not None:
-            for name, value in task.joint_qpos(config, extra).items():
-                if name not in si.task_joint_names:
-                    raise ValueError(
-                        f"task {task.name!r}: joint_qpos names {name!r}, not one of its "
-                        f"joints {si.task_joint_names}"
-                    )
-                adr = int(si.task_joint_qpos_adr[si.task_joint_names.index(name)])
-                qpos = qpos.at[adr].set(value)
-        mocap_pos = jnp.zeros((mj_model.nmocap, 3)).at[si.mocap_id].set(si.home_tcp_pos)
-        mocap_quat = (
-            jnp.zeros((mj_model.nmocap, 4))
-            .at[si.mocap_id]
-            .set(robot.xyzw_to_wxyz(jnp.asarray(si.home_tcp_quat, jnp.float32)))
-        )
-        if task_mocap_ids.size:
-            pos, quat = task.mocap(config, extra)
-            mocap_pos = mocap_pos.at[task_mocap_ids].set(pos)
-            mocap_quat = mocap_quat.at[task_mocap_ids].set(quat)
-        if distractor_ids.size:
-            # A key of its own (not a 5th split) keeps the other variants' draws unchanged.
-            pos, quat = variants.distractor_poses(
-                jax.random.fold_in(key, 0xD157), variant.num_distractors
-            )
-            mocap_pos = mocap_pos.at[distractor_ids].set(pos)
-            mocap_quat = mocap_quat.at[distractor_ids].set(quat)
-        data = mjx.make_data(mjx_model).replace(
-            qpos=qpos,
-            mocap_pos=mocap_pos,
-            mocap_quat=mocap_quat,
-            ctrl=jnp.zeros((mj_model.nu,)).at[si.finger_actuator].set(robot.FINGER_TRAVEL),
-        )
-        # Poses and contacts are all a reset needs (observations, success); mjx.step recomputes
-        # everything else from qpos/qvel, and skipping the full forward halves reset's compile.
-        model = carry_mocap_children(mjx_model, data, carriers)
-        data = mjx.collision(model, mjx.kinematics(model, data))
-        info = {
-            "object_pose": object_poses(si, data),
-            "instruction": jax.random.randint(instr_key, (), 0, len(task.instructions)),
-            "step": jnp.int32(0),
-            "grasp": jnp.zeros((2, n), bool),
-            "grasp_eq_data": jnp.asarray(mj_model.eq_data[si.grasp_eq], jnp.float32),
-            "key": next_key,
-            "obs_key": obs_key,
-            **extra,
-        }
-        metrics, success = evaluate(data, info)
-        return State(
-            data=data,
-            obs=observe(data, obs_key),
-            reward=success.astype(jnp.float32),
-            done=success,
-            metrics=metrics,
-            info=info,
-        )
-
-    def physics(model: mjx.Model, data: mjx.Data, target: jax.Array) -> mjx.Data:
-        """Runs the substeps with mocap targets interpolated from the previous target."""
-        ids = si.mocap_id
-        pos0, quat0 = data.mocap_pos[ids], data.mocap_quat[ids]
-        pos1, quat1 = target[:, :3], robot.xyzw_to_wxyz(target[:, 3:7])
-
-        def substep(d, k):
-            t = (k + 1.0) / substeps
-            d = d.replace(
-                mocap_pos=d.mocap_pos.at[ids].set(pos0 + t * (pos1 - pos0)),
-                mocap_quat=d.mocap_quat.at[ids].set(nlerp_wxyz(quat0, quat1, t)),
-            )
-            return mjx.step(model, d), None
-
-        data, _ = jax.lax.scan(substep, data, jnp.arange(substeps, dtype=jnp.float32))
-        return data
-
-    def advance(state: State, action: jax.Array, render: bool) -> State:
-        action = jnp.asarray(action, jnp.float32)
-        if action.shape != (2, 8):
-            raise ValueError(f"action must have shape (2, 8), got {action.shape}")
-        target = robot.clamp_action(action, lo, hi)
-        closed = target[:, 7] < 0.5
-        data, info = state.data, state.info
-        touch = contact_summary(si, roles, data)
-        grasp, rows = update_grasp(
-            si, data, touch, info["grasp"], info["grasp_eq_data"], closed, config.grasp_mode
-        )
-        if config.friction_grasp_only:
-            grasp = jnp.zeros_like(grasp)
-        eq_active = data.eq_active.at[grasp_eq_flat].set(grasp.reshape(-1))
-        ctrl = data.ctrl.at[si.finger_actuator].set(robot.finger_ctrl(target[:, 7]))
-        data = data.replace(eq_active=eq_active, ctrl=ctrl)
-        model = mjx_model.replace(
-            eq_data=mjx_model.eq_data.at[grasp_eq_flat].set(rows.reshape(-1, rows.shape[-1]))
-        )
-        model = carry_mocap_children(model, data, carriers)
-        data = physics(model, data, target)
-        key, obs_key = jax.random.split(info["key"])
-        info = {
-            **info,
-            "object_pose": object_poses(si, data),
-            "step": info["step"] + 1,
-            "grasp": grasp,
-            "grasp_eq_data": rows,
-            "key": key,
-            "obs_key": obs_key,
-        }
-        metrics, success = evaluate(data, info)
-        return State(
-            data=data,
-            obs=observe(data, obs_key) if render else {**state.obs, **observe_body(data)},
-            reward=success.astype(jnp.float32),
-            done=success,
-            metrics=metrics,
-            info=info,
-        )
-
-    def step(state: State, action: jax.Array) -> State:
-        return advance(state, action, render=True)
-
-    def step_without_cloud(state: State, action: jax.Array) -> State:
-        return advance(state, action, render=False)
-
-    def expert_plan(state: State) -> jax.Array:
-        plan = task.expert(config, si, state)
-        return pad_plan(plan, config.max_episode_steps)
-
-    return Env(
-        name=task.name,
+    return EnvContext(
+        task=task,
         config=config,
+        variant=variant,
         mj_model=mj_model,
         mjx_model=mjx_model,
-        scene=si,
-        instructions=tuple(task.instructions),
-        n_objects=n,
-        tracked_object=task.tracked_object,
-        action_shape=(2, 8),
-        control_dt=float(config.control_dt),
-        max_episode_steps=int(config.max_episode_steps),
+        si=si,
+        roles=geom_roles(mj_model, si),
         substeps=substeps,
+        distractor_ids=distractor_ids,
+        task_mocap_ids=task_mocap_ids,
+        carriers=mocap_parents(mj_model),
         cameras=cams,
-        reset=reset,
-        step=step,
-        expert_plan=expert_plan,
-        observe=observe,
-        step_without_cloud=step_without_cloud,
-        with_cloud=with_cloud,
+        ray_origins=ray_origins,
+        ray_dirs=ray_dirs,
+        reach_lo=jnp.asarray(si.reach_lo),
+        reach_hi=jnp.asarray(si.reach_hi),
+        crop_lo=tuple(config.crop_lo),
+        crop_hi=tuple(config.crop_hi),
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Observation and success.
+
+
+def observe_cloud(ctx: EnvContext, data: mjx.Data, key: jax.Array) -> dict:
+    """The ray-cast part of the observation: ``points``, ``colors``, ``segment`` (CLOUD_KEYS).
+
+    ``key`` (the state's ``info["obs_key"]``) draws the point subsample; its fold 1 draws the
+    lighting of the brightness / flicker variants.
+    """
+    variant = ctx.variant
+    light = {}
+    if variant.brightness != 1.0 or variant.flicker is not None:
+        light["brightness"] = variants.brightness(variant, jax.random.fold_in(key, 1))
+    cloud = camera.point_cloud(
+        ctx.mjx_model,
+        data,
+        ctx.ray_origins,
+        ctx.ray_dirs,
+        key,
+        num_points=ctx.config.num_points,
+        crop_lo=ctx.crop_lo,
+        crop_hi=ctx.crop_hi,
+        geom_segment=ctx.si.geom_segment,
+        caster=ctx.config.ray_caster,
+        **light,
+    )
+    return {name: cloud[name] for name in CLOUD_KEYS}
+
+
+def observe_body(ctx: EnvContext, data: mjx.Data) -> dict:
+    """The cheap part of the observation: hand poses, joint positions and velocities."""
+    si = ctx.si
+    return {
+        "proprio": proprio(si, data),
+        "joint_pos": data.qpos[si.arm_qpos_adr.reshape(-1)],
+        "joint_vel": data.qvel[si.arm_dof_adr.reshape(-1)],
+    }
+
+
+def observe(ctx: EnvContext, data: mjx.Data, key: jax.Array) -> dict:
+    """The whole observation of ``data`` (cloud drawn with ``key``, then the body part)."""
+    return {**observe_cloud(ctx, data, key), **observe_body(ctx, data)}
+
+
+def with_cloud(ctx: EnvContext, state: State) -> State:
+    """``state`` with its cloud entries rendered for its own data and ``info["obs_key"]``."""
+    return state.replace(obs={**state.obs, **observe_cloud(ctx, state.data, state.info["obs_key"])})
+
+
+def evaluate(ctx: EnvContext, data: mjx.Data, info: dict) -> tuple[dict, jax.Array]:
+    """Success of the task in ``data`` and the metrics (``success``, ``table_contacts``)."""
+    touch = contact_summary(ctx.si, ctx.roles, data)
+    success = ctx.task.success(ctx.config, ctx.si, data, info, touch)
+    metrics = {
+        "success": success.astype(jnp.float32),
+        "table_contacts": touch["table_contacts"],
+    }
+    return metrics, success
+
+
+# ---------------------------------------------------------------------------------------------
+# Reset.
+
+
+def initial_qpos(ctx: EnvContext, object_qpos: jax.Array, extra: dict) -> jax.Array:
+    """(nq,) home posture with the task's free objects and task joints placed.
+
+    Args:
+      object_qpos: (n_free, 7) [xyz, wxyz] from ``task.init``, in object order.
+      extra: init's extra info, read by ``task.joint_qpos``.
+    """
+    task, si = ctx.task, ctx.si
+    qpos = jnp.asarray(si.home_qpos, jnp.float32)
+    free = si.free_objects
+    if object_qpos.shape != (free.size, 7):
+        raise ValueError(
+            f"task {task.name!r}: init must return ({free.size}, 7) qpos for its free "
+            f"objects, got {object_qpos.shape}"
+        )
+    for row, j in enumerate(free):  # static loop over a handful of objects
+        adr = int(si.object_qpos_adr[j])
+        qpos = qpos.at[adr : adr + 7].set(object_qpos[row])
+    if task.joint_qpos is not None:
+        for name, value in task.joint_qpos(ctx.config, extra).items():
+            if name not in si.task_joint_names:
+                raise ValueError(
+                    f"task {task.name!r}: joint_qpos names {name!r}, not one of its "
+                    f"joints {si.task_joint_names}"
+                )
+            adr = int(si.task_joint_qpos_adr[si.task_joint_names.index(name)])
+            qpos = qpos.at[adr].set(value)
+    return qpos
+
+
+def initial_mocap(ctx: EnvContext, key: jax.Array, extra: dict) -> tuple[jax.Array, jax.Array]:
+    """Mocap poses at reset: (nmocap, 3) positions and (nmocap, 4) wxyz quaternions.
+
+    The arms' targets sit at the home grasp poses, the task's mocap bodies where
+    ``task.mocap`` puts them, the distractors at random resting poses drawn from
+    ``fold_in(key, 0xD157)`` (``key`` is the reset key).
+    """
+    si, nmocap = ctx.si, ctx.mj_model.nmocap
+    mocap_pos = jnp.zeros((nmocap, 3)).at[si.mocap_id].set(si.home_tcp_pos)
+    mocap_quat = (
+        jnp.zeros((nmocap, 4))
+        .at[si.mocap_id]
+        .set(quaternions.xyzw_to_wxyz(jnp.asarray(si.home_tcp_quat, jnp.float32)))
+    )
+    if ctx.task_mocap_ids.size:
+        pos, quat = ctx.task.mocap(ctx.config, extra)
+        mocap_pos = mocap_pos.at[ctx.task_mocap_ids].set(pos)
+        mocap_quat = mocap_quat.at[ctx.task_mocap_ids].set(quat)
+    if ctx.distractor_ids.size:
+        # A key of its own (not a 5th split) keeps the other variants' draws unchanged.
+        pos, quat = variants.distractor_poses(
+            jax.random.fold_in(key, 0xD157), ctx.variant.num_distractors
+        )
+        mocap_pos = mocap_pos.at[ctx.distractor_ids].set(pos)
+        mocap_quat = mocap_quat.at[ctx.distractor_ids].set(quat)
+    return mocap_pos, mocap_quat
+
+
+def reset(ctx: EnvContext, key: jax.Array) -> State:
+    """A fresh episode: the task's random layout, arms at home, open grippers, no welds.
+
+    ``key`` is split into the task's init key, the instruction key, the first observation
+    key (``info["obs_key"]``) and the key the steps go on with (``info["key"]``).
+    """
+    task, si, mj_model = ctx.task, ctx.si, ctx.mj_model
+    init_key, instr_key, obs_key, next_key = jax.random.split(key, 4)
+    object_qpos, extra = task.init(init_key, ctx.config)
+    qpos = initial_qpos(ctx, object_qpos, extra)
+    mocap_pos, mocap_quat = initial_mocap(ctx, key, extra)
+    data = mjx.make_data(ctx.mjx_model).replace(
+        qpos=qpos,
+        mocap_pos=mocap_pos,
+        mocap_quat=mocap_quat,
+        ctrl=jnp.zeros((mj_model.nu,)).at[si.finger_actuator].set(robot.FINGER_TRAVEL),
+    )
+    # Poses and contacts are all a reset needs (observations, success); mjx.step recomputes
+    # everything else from qpos/qvel, and skipping the full forward halves reset's compile.
+    model = carry_mocap_children(ctx.mjx_model, data, ctx.carriers)
+    data = mjx.collision(model, mjx.kinematics(model, data))
+    info = {
+        "object_pose": object_poses(si, data),
+        "instruction": jax.random.randint(instr_key, (), 0, len(task.instructions)),
+        "step": jnp.int32(0),
+        "grasp": jnp.zeros((2, si.n_objects), bool),
+        "grasp_eq_data": jnp.asarray(mj_model.eq_data[si.grasp_eq], jnp.float32),
+        "key": next_key,
+        "obs_key": obs_key,
+        **extra,
+    }
+    metrics, success = evaluate(ctx, data, info)
+    return State(
+        data=data,
+        obs=observe(ctx, data, obs_key),
+        reward=success.astype(jnp.float32),
+        done=success,
+        metrics=metrics,
+        info=info,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Step.
+
+
+def grip(
+    ctx: EnvContext, data: mjx.Data, info: dict, target: jax.Array
+) -> tuple[mjx.Model, mjx.Data, jax.Array, jax.Array]:
+    """Grasp welds and finger command of one step, from the contacts of the current state.
+
+    Args:
+      data, info: the current state's.
+      target: (2, 8) clamped action; openness below 0.5 commands a closed gripper.
+
+    Returns:
+      model: ``ctx.mjx_model`` with the weld rows in ``eq_data`` and the mocap carriers'
+        children placed (`carry_mocap_children`); data: with the welds' ``eq_active`` and the
+        finger ``ctrl``; grasp (2, n) bool and rows (2, n, neq_data), the new welds.
+    """
+    si, mjx_model = ctx.si, ctx.mjx_model
+    grasp_eq_flat = si.grasp_eq.reshape(-1)
+    closed = target[:, 7] < 0.5
+    touch = contact_summary(si, ctx.roles, data)
+    grasp, rows = update_grasp(
+        si, data, touch, info["grasp"], info["grasp_eq_data"], closed, ctx.config.grasp_mode
+    )
+    if ctx.config.friction_grasp_only:
+        grasp = jnp.zeros_like(grasp)
+    eq_active = data.eq_active.at[grasp_eq_flat].set(grasp.reshape(-1))
+    ctrl = data.ctrl.at[si.finger_actuator].set(robot.finger_ctrl(target[:, 7]))
+    data = data.replace(eq_active=eq_active, ctrl=ctrl)
+    model = mjx_model.replace(
+        eq_data=mjx_model.eq_data.at[grasp_eq_flat].set(rows.reshape(-1, rows.shape[-1]))
+    )
+    model = carry_mocap_children(model, data, ctx.carriers)
+    return model, data, grasp, rows
+
+
+def physics(ctx: EnvContext, model: mjx.Model, data: mjx.Data, target: jax.Array) -> mjx.Data:
+    """Runs the substeps with mocap targets interpolated from the previous target.
+
+    Positions move linearly and orientations by nlerp from the mocap poses in ``data`` to
+    ``target`` (2, 8), reaching it at the last substep.
+    """
+    ids, substeps = ctx.si.mocap_id, ctx.substeps
+    pos0, quat0 = data.mocap_pos[ids], data.mocap_quat[ids]
+    pos1, quat1 = target[:, :3], quaternions.xyzw_to_wxyz(target[:, 3:7])
+
+    def substep(d, k):
+        t = (k + 1.0) / substeps
+        d = d.replace(
+            mocap_pos=d.mocap_pos.at[ids].set(pos0 + t * (pos1 - pos0)),
+            mocap_quat=d.mocap_quat.at[ids].set(quaternions.nlerp_wxyz(quat0, quat1, t)),
+        )
+        return mjx.step(model, d), None
+
+    data, _ = jax.lax.scan(substep, data, jnp.arange(substeps, dtype=jnp.float32))
+    return data
+
+
+def advance(ctx: EnvContext, state: State, action: jax.Array, render: bool) -> State:
+    """One control step (see the module docstring); ``render=False`` keeps the old cloud.
+
+    ``info["key"]`` is split into the next ``info["key"]`` and the new ``info["obs_key"]``,
+    which draws the new cloud, so the key is the same whether or not it is rendered now.
+    """
+    action = jnp.asarray(action, jnp.float32)
+    if action.shape != (2, 8):
+        raise ValueError(f"action must have shape (2, 8), got {action.shape}")
+    target = robot.clamp_action(action, ctx.reach_lo, ctx.reach_hi)
+    info = state.info
+    model, data, grasp, rows = grip(ctx, state.data, info, target)
+    data = physics(ctx, model, data, target)
+    key, obs_key = jax.random.split(info["key"])
+    info = {
+        **info,
+        "object_pose": object_poses(ctx.si, data),
+        "step": info["step"] + 1,
+        "grasp": grasp,
+        "grasp_eq_data": rows,
+        "key": key,
+        "obs_key": obs_key,
+    }
+    metrics, success = evaluate(ctx, data, info)
+    return State(
+        data=data,
+        obs=observe(ctx, data, obs_key) if render else {**state.obs, **observe_body(ctx, data)},
+        reward=success.astype(jnp.float32),
+        done=success,
+        metrics=metrics,
+        info=info,
+    )
+
+
+def step(ctx: EnvContext, state: State, action: jax.Array) -> State:
+    """One control step with a fresh observation (``Env.step``)."""
+    return advance(ctx, state, action, render=True)
+
+
+def step_without_cloud(ctx: EnvContext, state: State, action: jax.Array) -> State:
+    """`step` with the cloud entries of ``obs`` carried over (``Env.step_without_cloud``)."""
+    return advance(ctx, state, action, render=False)
+
+
+def expert_plan(ctx: EnvContext, state: State) -> jax.Array:
+    """The task's scripted plan from ``state``, padded to (max_episode_steps, 2, 8)."""
+    plan = ctx.task.expert(ctx.config, ctx.si, state)
+    return pad_plan(plan, ctx.config.max_episode_steps)
 
 
 def pad_plan(plan: jax.Array, length: int) -> jax.Array:
     """(T, 2, 8) -> (length, 2, 8): truncated, or padded by repeating the last action."""
     index = jnp.minimum(jnp.arange(length), plan.shape[0] - 1)
     return plan[index]
+
+
+# ---------------------------------------------------------------------------------------------
+# The env.
+
+
+def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
+    """Compiles the scene of ``task`` and returns its env (see the module docstring).
+
+    The env's functions are this module's `reset`, `step`, ... with the `EnvContext` of
+    ``task`` and ``config`` bound.
+    """
+    ctx = make_context(task, config)
+    config = ctx.config
+    return Env(
+        name=task.name,
+        config=config,
+        mj_model=ctx.mj_model,
+        mjx_model=ctx.mjx_model,
+        scene=ctx.si,
+        instructions=tuple(task.instructions),
+        n_objects=ctx.si.n_objects,
+        tracked_object=task.tracked_object,
+        action_shape=(2, 8),
+        control_dt=float(config.control_dt),
+        max_episode_steps=int(config.max_episode_steps),
+        substeps=ctx.substeps,
+        cameras=ctx.cameras,
+        reset=functools.partial(reset, ctx),
+        step=functools.partial(step, ctx),
+        expert_plan=functools.partial(expert_plan, ctx),
+        observe=functools.partial(observe, ctx),
+        step_without_cloud=functools.partial(step_without_cloud, ctx),
+        with_cloud=functools.partial(with_cloud, ctx),
+    )
 
 
 # ---------------------------------------------------------------------------------------------

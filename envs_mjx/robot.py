@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from envs_mjx import quaternions
+
 # (a_{i-1}, d_i, alpha_{i-1}) for joints 1..7, metres and radians (public Franka table).
 PANDA_DH = (
     (0.0, 0.333, 0.0),
@@ -215,7 +217,7 @@ def add_panda_arm(
     names_bodies, names_joints = [], []
     base_rot = _rot_z(base_yaw)
     base = np.asarray(base_pos, float)
-    yaw_q = [math.cos(base_yaw / 2), 0.0, 0.0, math.sin(base_yaw / 2)]
+    yaw_q = list(quaternions.yaw_quat_wxyz_tuple(base_yaw))
     # Base column from the mounting surface up towards the shoulder (link 1 origin is d1 up).
     spec.worldbody.add_geom(
         name=f"{prefix}link0",
@@ -267,7 +269,7 @@ def add_panda_arm(
         parent = body
 
     hand = parent  # link 7 carries the hand
-    mount_q = [math.cos(HAND_MOUNT_YAW / 2), 0.0, 0.0, math.sin(HAND_MOUNT_YAW / 2)]
+    mount_q = list(quaternions.yaw_quat_wxyz_tuple(HAND_MOUNT_YAW))
     hand_aff = hb.table | hb.obj | hb.handle
     hand.add_geom(
         name=f"{prefix}palm",
@@ -359,26 +361,6 @@ def add_panda_arm(
     )
 
 
-# ---------------------------------------------------------------------------------------------
-# Quaternion helpers (xyzw at the boundary, wxyz inside MuJoCo).
-
-
-def xyzw_to_wxyz(q: jax.Array) -> jax.Array:
-    """(..., 4) xyzw -> (..., 4) wxyz."""
-    return jnp.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
-
-
-def wxyz_to_xyzw(q: jax.Array) -> jax.Array:
-    """(..., 4) wxyz -> (..., 4) xyzw."""
-    return jnp.concatenate([q[..., 1:], q[..., :1]], axis=-1)
-
-
-def normalize_quat(q: jax.Array) -> jax.Array:
-    """(..., 4) unit quaternion (xyzw); an all-zero input becomes the identity (0, 0, 0, 1)."""
-    norm = jnp.linalg.norm(q, axis=-1, keepdims=True)
-    return jnp.where(norm > 1e-8, q / jnp.maximum(norm, 1e-8), jnp.zeros_like(q).at[..., -1].set(1))
-
-
 def clamp_action(action: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
     """Clamps per-arm target positions to a box and openness to [0, 1]; normalises quaternions.
 
@@ -391,7 +373,7 @@ def clamp_action(action: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
     """
     action = jnp.nan_to_num(action)
     pos = jnp.clip(action[:, :3], lo, hi)
-    quat = normalize_quat(action[:, 3:7])
+    quat = quaternions.normalize_xyzw(action[:, 3:7])
     # Canonical sign (qw >= 0) so the same rotation always gives the same target.
     quat = jnp.where(quat[:, 3:4] < 0, -quat, quat)
     grip = jnp.clip(action[:, 7:8], 0.0, 1.0)

@@ -10,7 +10,6 @@ and described by a static ``SceneInfo`` of indices the jitted env code gathers w
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable, Sequence
 
 import mujoco
@@ -355,8 +354,3 @@ def build_scene(
         task_joint_dof_adr=np.array([m.jnt_dofadr[j] for j in task_joints], dtype=np.int64),
     )
     return m, info
-
-
-def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
-    """wxyz quaternion of a rotation by ``yaw`` about world z (MjSpec convention)."""
-    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))

@@ -36,7 +36,7 @@ import ml_collections
 import mujoco
 import numpy as np
 
-from envs_mjx import scene
+from envs_mjx import quaternions, scene
 
 DEFAULT = "default"
 UNSEEN_COLOR_RGB = (0.55, 0.20, 0.80)  # violet: no task object uses it
@@ -185,8 +185,7 @@ def distractor_poses(key: jax.Array, num: int) -> tuple[jax.Array, jax.Array]:
     y = side * (_SLOT_ABS_Y[0] + (_SLOT_ABS_Y[1] - _SLOT_ABS_Y[0]) * u[:, 1])
     z = scene.TABLE_TOP_Z + jnp.asarray([distractor_rest_height(i) for i in range(num)])
     yaw = jax.random.uniform(k_yaw, (num,), minval=-jnp.pi, maxval=jnp.pi)
-    quat = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], axis=-1)
-    return jnp.stack([x, y, z], axis=-1), quat
+    return jnp.stack([x, y, z], axis=-1), quaternions.yaw_quat_wxyz(yaw)
 
 
 def recolor(m: mujoco.MjModel, geom_segment: np.ndarray, segment: int, rgb) -> np.ndarray:

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from envs_mjx import camera
+from envs_mjx import camera, quaternions
 
 DEFAULT_WIDTH = 160
 DEFAULT_HEIGHT = 120
@@ -272,21 +272,6 @@ def draw_points(image, spec: camera.CameraSpec, points, colors, radius: float = 
     return draw_discs(image, to_pixels(spec, np.asarray(points).reshape(-1, 3)), radius, colors)
 
 
-def _axes_xyzw(quat) -> np.ndarray:
-    """(..., 4) quaternions xyzw (need not be unit) -> (..., 3, 3) rotation, columns = axes."""
-    q = np.asarray(quat, np.float64)
-    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], -1),
-            np.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], -1),
-            np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=-1,
-    )
-
-
 def gripper_glyph(poses, length: float = 0.06) -> np.ndarray:
     """World-frame line segments drawing each pose as a gripper.
 
@@ -303,7 +288,7 @@ def gripper_glyph(poses, length: float = 0.06) -> np.ndarray:
     poses = np.asarray(poses, np.float64)
     if poses.ndim != 2 or poses.shape[-1] not in (7, 8):
         raise ValueError(f"poses must be (N, 7) or (N, 8) [xyz, qxyzw(, open)], got {poses.shape}")
-    pos, axes = poses[:, :3], _axes_xyzw(poses[:, 3:7])
+    pos, axes = poses[:, :3], quaternions.quat_to_mat_xyzw_np(poses[:, 3:7])
     opening = np.clip(poses[:, 7], 0.0, 1.0) if poses.shape[-1] == 8 else np.ones(len(poses))
     half_bar = 0.5 * length * (0.25 + 0.75 * opening)[:, None] * axes[:, :, 1]
     stem = np.stack([pos, pos - length * axes[:, :, 2]], axis=1)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import ml_collections
 import mujoco
 
-from envs_mjx import scene
+from envs_mjx import quaternions, scene
 
 
 def layout_frame(key: jax.Array, config: ml_collections.ConfigDict) -> tuple[jax.Array, jax.Array]:
@@ -39,52 +39,20 @@ def rotate_xy(xy: jax.Array, yaw: jax.Array) -> jax.Array:
     return jnp.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1)
 
 
-def yaw_quat_wxyz(yaw: jax.Array) -> jax.Array:
-    """(4,) wxyz rotation about world z (MuJoCo qpos convention)."""
-    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
-
-
-def quat_xyzw_mul(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Hamilton product of xyzw quaternions (..., 4)."""
-    ax, ay, az, aw = jnp.moveaxis(a, -1, 0)
-    bx, by, bz, bw = jnp.moveaxis(b, -1, 0)
-    return jnp.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        axis=-1,
-    )
-
-
 def down_quat(yaw: jax.Array) -> jax.Array:
     """(4,) xyzw grasp-point orientation pointing down, turned by ``yaw`` about world z.
 
     At yaw 0 the fingers slide along world y (the arms' home orientation); the hand's x axis
     (the narrow side of the palm) points along world (cos yaw, sin yaw).
     """
-    z_turn = jnp.stack([0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2), jnp.cos(yaw / 2)])
-    return quat_xyzw_mul(z_turn, jnp.asarray(scene.DOWN_QUAT, jnp.float32))
+    z_turn = quaternions.yaw_quat_xyzw(yaw)
+    return quaternions.quat_mul_xyzw(z_turn, jnp.asarray(scene.DOWN_QUAT, jnp.float32))
 
 
 def arm_pose(pos: jax.Array, quat: jax.Array, openness) -> jax.Array:
     """(8,) [xyz, quat xyzw, open] from parts."""
     return jnp.concatenate(
         [jnp.asarray(pos, jnp.float32), quat, jnp.reshape(jnp.asarray(openness, jnp.float32), (1,))]
-    )
-
-
-def quat_xyzw_to_matrix(quat_xyzw: jax.Array) -> jax.Array:
-    """(3, 3) rotation matrix of a unit xyzw quaternion (4,)."""
-    x, y, z, w = quat_xyzw
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
     )
 
 
@@ -107,12 +75,6 @@ def smoothstep(t: jax.Array) -> jax.Array:
     return t * t * (3.0 - 2.0 * t)
 
 
-def _nlerp_xyzw(q0: jax.Array, q1: jax.Array, t: jax.Array) -> jax.Array:
-    q1 = jnp.where(jnp.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
-    q = (1.0 - t) * q0 + t * q1
-    return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-
-
 def segment(start: jax.Array, end: jax.Array, steps: int, arc_height: float = 0.0) -> jax.Array:
     """Interpolated actions from ``start`` (exclusive) to ``end`` (inclusive).
 
@@ -129,7 +91,7 @@ def segment(start: jax.Array, end: jax.Array, steps: int, arc_height: float = 0.
     p0, p1 = start[None, :, :3], end[None, :, :3]
     ctrl = 0.5 * (p0 + p1) + jnp.array([0.0, 0.0, arc_height])
     pos = (1 - s) ** 2 * p0 + 2 * (1 - s) * s * ctrl + s**2 * p1
-    quat = _nlerp_xyzw(start[None, :, 3:7], end[None, :, 3:7], s)
+    quat = quaternions.nlerp_xyzw(start[None, :, 3:7], end[None, :, 3:7], s)
     grip = start[None, :, 7:8] + s * (end[None, :, 7:8] - start[None, :, 7:8])
     return jnp.concatenate([pos, quat, grip], axis=-1)
 
@@ -161,3 +123,30 @@ def waypoint_plan(
 def free_joint_qpos(pos: jax.Array, quat_wxyz: jax.Array) -> jax.Array:
     """(7,) free-joint qpos [xyz, wxyz]."""
     return jnp.concatenate([pos, quat_wxyz]).astype(jnp.float32)
+
+
+def place_on_table(
+    k_xy: jax.Array,
+    k_yaw: jax.Array,
+    origin: jax.Array,
+    yaw: jax.Array,
+    nominal_xy,
+    xy_range,
+    yaw_range: float,
+    half_height: float,
+) -> jax.Array:
+    """(7,) free-joint qpos [xyz, wxyz] of an object resting on the table at a random spot.
+
+    The object's xy is ``nominal_xy`` (2,) plus a uniform offset in +-``xy_range`` (2,), both
+    in the layout frame ``(origin (2,), yaw ())`` of `layout_frame`; its yaw is the layout's
+    plus a uniform draw in +-``yaw_range``; its frame sits ``half_height`` above the table top
+    (a cube resting on a face). ``k_xy`` draws the offset, ``k_yaw`` the yaw.
+    """
+    rx, ry = xy_range
+    local = jnp.asarray(nominal_xy) + jax.random.uniform(
+        k_xy, (2,), minval=jnp.array([-rx, -ry]), maxval=jnp.array([rx, ry])
+    )
+    object_yaw = yaw + jax.random.uniform(k_yaw, (), minval=-yaw_range, maxval=yaw_range)
+    xy = origin + rotate_xy(local, yaw)
+    pos = jnp.concatenate([xy, jnp.array([scene.TABLE_TOP_Z + half_height])])
+    return free_joint_qpos(pos, quaternions.yaw_quat_wxyz(object_yaw))

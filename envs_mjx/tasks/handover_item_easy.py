@@ -28,7 +28,7 @@ import ml_collections
 import mujoco
 import numpy as np
 
-from envs_mjx import base, robot, scene
+from envs_mjx import base, quaternions, robot, scene
 from envs_mjx.tasks import common
 
 NAME = "handover_item_easy"
@@ -75,16 +75,10 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
 def init(key: jax.Array, config: ml_collections.ConfigDict):
     k_frame, k_xy, k_yaw = jax.random.split(key, 3)
     origin, yaw = common.layout_frame(k_frame, config)
-    rx, ry = config.cube_xy_range
-    local = jnp.asarray(config.cube_local) + jax.random.uniform(
-        k_xy, (2,), minval=jnp.array([-rx, -ry]), maxval=jnp.array([rx, ry])
-    )
-    cube_yaw = yaw + jax.random.uniform(
-        k_yaw, (), minval=-config.cube_yaw_range, maxval=config.cube_yaw_range
-    )
-    xy = origin + common.rotate_xy(local, yaw)
-    pos = jnp.concatenate([xy, jnp.array([scene.TABLE_TOP_Z + config.cube_half])])
-    qpos = common.free_joint_qpos(pos, common.yaw_quat_wxyz(cube_yaw))
+    qpos = common.place_on_table(
+        k_xy, k_yaw, origin, yaw, config.cube_local, config.cube_xy_range,
+        config.cube_yaw_range, config.cube_half,
+    )  # fmt: skip
     # The workspace frame is kept for the expert (the meeting point lives in it).
     return qpos[None], {"workspace_origin": origin, "workspace_yaw": yaw}
 
@@ -100,12 +94,6 @@ def success(config, si, data, info, touch) -> jax.Array:
     lifted = bottom - scene.TABLE_TOP_Z >= config.lift_height
     giver_free = ~holds(touch, info, GIVER) & ~touch["hand"][GIVER, 0]
     return holds(touch, info, RECEIVER) & giver_free & lifted
-
-
-def yaw_of(quat_xyzw: jax.Array) -> jax.Array:
-    """() heading of a body's x axis about world z."""
-    x, y, z, w = quat_xyzw
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def wrap_quarter(angle: jax.Array) -> jax.Array:
@@ -126,7 +114,7 @@ def side_quat(yaw: jax.Array, sign: float) -> jax.Array:
     hand_y = ex
     hand_x = jnp.cross(hand_y, hand_z)
     mat = jnp.stack([hand_x, hand_y, hand_z], axis=-1)
-    return robot.wxyz_to_xyzw(base.mat_to_quat_wxyz(mat))
+    return quaternions.wxyz_to_xyzw(quaternions.mat_to_quat_wxyz(mat))
 
 
 def expert(config, si, state) -> jax.Array:
@@ -137,7 +125,7 @@ def expert(config, si, state) -> jax.Array:
     table = scene.TABLE_TOP_Z
     # Giver: fingers across the face pair closest to the workspace x axis (hand x along +y).
     meet_yaw = ws_yaw + jnp.pi / 2
-    grasp_yaw = meet_yaw + wrap_quarter(yaw_of(cube[3:7]) - meet_yaw)
+    grasp_yaw = meet_yaw + wrap_quarter(quaternions.yaw_of_xyzw(cube[3:7]) - meet_yaw)
     meet = jnp.concatenate([info["workspace_origin"], jnp.array([table + config.meet_height])])
     lateral = jnp.stack([-jnp.sin(ws_yaw), jnp.cos(ws_yaw), 0.0])  # workspace +y
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import ml_collections
 import mujoco
 
-from envs_mjx import base, robot, scene
+from envs_mjx import base, quaternions, robot, scene
 from envs_mjx.tasks import common
 
 NAME = "lift_tray"
@@ -141,17 +141,11 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
     item_pos = jnp.concatenate([origin + common.rotate_xy(item_local, yaw), jnp.array([item_z])])
     qpos = jnp.stack(
         [
-            common.free_joint_qpos(tray_pos, common.yaw_quat_wxyz(yaw)),
-            common.free_joint_qpos(item_pos, common.yaw_quat_wxyz(item_yaw)),
+            common.free_joint_qpos(tray_pos, quaternions.yaw_quat_wxyz(yaw)),
+            common.free_joint_qpos(item_pos, quaternions.yaw_quat_wxyz(item_yaw)),
         ]
     )
     return qpos, {}
-
-
-def _up_axis(quat_xyzw: jax.Array) -> jax.Array:
-    """World direction of a body's local z axis, (3,)."""
-    x, y, z, w = quat_xyzw
-    return jnp.stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)])
 
 
 def success(config, si, data, info, touch) -> jax.Array:
@@ -163,7 +157,7 @@ def success(config, si, data, info, touch) -> jax.Array:
         item_bottom - scene.TABLE_TOP_Z >= config.lift_height
     )
     held = jnp.all(info["grasp"][:, 0] | touch["pinch"][:, 0])
-    level = _up_axis(tray[3:7])[2] >= jnp.cos(config.max_tilt)
+    level = quaternions.z_axis_xyzw(tray[3:7])[2] >= jnp.cos(config.max_tilt)
     return lifted & held & level
 
 

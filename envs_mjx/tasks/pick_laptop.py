@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import ml_collections
 import mujoco
 
-from envs_mjx import base, robot, scene
+from envs_mjx import base, quaternions, robot, scene
 from envs_mjx.tasks import common
 
 NAME = "pick_laptop"
@@ -103,7 +103,7 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
         k_yaw, (), minval=-config.laptop_yaw_range, maxval=config.laptop_yaw_range
     )
     pos = jnp.concatenate([origin + common.rotate_xy(local, yaw), jnp.array([scene.TABLE_TOP_Z])])
-    return common.free_joint_qpos(pos, common.yaw_quat_wxyz(laptop_yaw))[None], {}
+    return common.free_joint_qpos(pos, quaternions.yaw_quat_wxyz(laptop_yaw))[None], {}
 
 
 def lid_corners(config, laptop_pose: jax.Array, angle: jax.Array) -> jax.Array:
@@ -119,7 +119,7 @@ def lid_corners(config, laptop_pose: jax.Array, angle: jax.Array) -> jax.Array:
     c, s = jnp.cos(angle), jnp.sin(angle)
     hinge_rot = jnp.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about the lid's y
     in_base = jnp.asarray(hinge_pos(config)) + local @ hinge_rot.T
-    return laptop_pose[:3] + in_base @ common.quat_xyzw_to_matrix(laptop_pose[3:7]).T
+    return laptop_pose[:3] + in_base @ quaternions.quat_to_mat_xyzw(laptop_pose[3:7]).T
 
 
 def _hinge_angle(si, data) -> jax.Array:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import ml_collections
 import mujoco
 
-from envs_mjx import base, robot, scene
+from envs_mjx import base, quaternions, robot, scene
 from envs_mjx.tasks import common
 
 NAME = "push_box"
@@ -93,7 +93,7 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
     box_xy = origin + common.rotate_xy(local, yaw)
     target_xy = origin + common.rotate_xy(local + jnp.array([distance, 0.0]), yaw)
     pos = jnp.concatenate([box_xy, jnp.array([scene.TABLE_TOP_Z + config.box_half[2]])])
-    qpos = common.free_joint_qpos(pos, common.yaw_quat_wxyz(box_yaw))
+    qpos = common.free_joint_qpos(pos, quaternions.yaw_quat_wxyz(box_yaw))
     extra = {
         "target_pos": jnp.concatenate([target_xy, jnp.array([scene.TABLE_TOP_Z])]),
         "target_yaw": yaw,
@@ -105,7 +105,7 @@ def mocap(config, info) -> tuple[jax.Array, jax.Array]:
     """Pose of the target plate's mocap body: (1, 3) position and (1, 4) wxyz quaternion."""
     del config
     pos = info["target_pos"] * jnp.array([1.0, 1.0, 0.0])  # the plate geom carries the height
-    return pos[None], common.yaw_quat_wxyz(info["target_yaw"])[None]
+    return pos[None], quaternions.yaw_quat_wxyz(info["target_yaw"])[None]
 
 
 def footprint_inside(box_pose, half, target_xy, target_yaw, target_half) -> jax.Array:

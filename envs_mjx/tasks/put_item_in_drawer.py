@@ -35,7 +35,7 @@ import ml_collections
 import mujoco
 import numpy as np
 
-from envs_mjx import base, robot, scene
+from envs_mjx import base, quaternions, robot, scene
 from envs_mjx.tasks import common
 
 NAME = "put_item_in_drawer"
@@ -201,16 +201,10 @@ def add_objects(spec: mujoco.MjSpec, config: ml_collections.ConfigDict) -> list[
 def init(key: jax.Array, config: ml_collections.ConfigDict):
     k_frame, k_cube, k_yaw, k_ajar = jax.random.split(key, 4)
     origin, yaw = common.layout_frame(k_frame, config)
-    rx, ry = config.cube_xy_range
-    cube_local = jnp.asarray(config.cube_xy) + jax.random.uniform(
-        k_cube, (2,), minval=jnp.array([-rx, -ry]), maxval=jnp.array([rx, ry])
-    )
-    cube_yaw = yaw + jax.random.uniform(
-        k_yaw, (), minval=-config.cube_yaw_range, maxval=config.cube_yaw_range
-    )
-    cube_xy = origin + common.rotate_xy(cube_local, yaw)
-    cube_pos = jnp.concatenate([cube_xy, jnp.array([scene.TABLE_TOP_Z + config.cube_half])])
-    qpos = common.free_joint_qpos(cube_pos, common.yaw_quat_wxyz(cube_yaw))
+    qpos = common.place_on_table(
+        k_cube, k_yaw, origin, yaw, config.cube_xy, config.cube_xy_range,
+        config.cube_yaw_range, config.cube_half,
+    )  # fmt: skip
     cabinet_xy = origin + common.rotate_xy(jnp.asarray(config.cabinet_xy), yaw)
     extra = {
         "cabinet_pos": jnp.concatenate([cabinet_xy, jnp.array([scene.TABLE_TOP_Z])]),
@@ -225,7 +219,7 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
 def mocap(config, info) -> tuple[jax.Array, jax.Array]:
     """Pose of the cabinet's mocap body: (1, 3) position and (1, 4) wxyz quaternion."""
     del config
-    return info["cabinet_pos"][None], common.yaw_quat_wxyz(info["cabinet_yaw"])[None]
+    return info["cabinet_pos"][None], quaternions.yaw_quat_wxyz(info["cabinet_yaw"])[None]
 
 
 def joint_qpos(config, info) -> dict:
@@ -242,7 +236,7 @@ def variation(instruction: jax.Array) -> jax.Array:
 def in_drawer(config, drawer_pose: jax.Array, point: jax.Array) -> jax.Array:
     """True when ``point`` (3,) lies inside the interior of the drawer at ``drawer_pose`` (7,)."""
     g = drawer_geometry(config)
-    local = common.quat_xyzw_to_matrix(drawer_pose[3:7]).T @ (point - drawer_pose[:3])
+    local = quaternions.quat_to_mat_xyzw(drawer_pose[3:7]).T @ (point - drawer_pose[:3])
     return jnp.all((local >= g["inner_lo"]) & (local <= g["inner_hi"]))
 
 
@@ -251,11 +245,6 @@ def success(config, si, data, info, touch) -> jax.Array:
     poses = info["object_pose"]
     drawer = poses[1 + variation(info["instruction"])]
     return in_drawer(config, drawer, poses[0, :3])
-
-
-def _yaw(quat_xyzw: jax.Array) -> jax.Array:
-    x, y, z, w = quat_xyzw
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def _slide_qpos_adr(si) -> jax.Array:
@@ -269,11 +258,11 @@ def expert(config, si, state) -> jax.Array:
     poses = info["object_pose"]
     v = variation(info["instruction"])
     drawer = poses[1 + v]
-    rot = common.quat_xyzw_to_matrix(drawer[3:7])
+    rot = quaternions.quat_to_mat_xyzw(drawer[3:7])
     g = drawer_geometry(config)
     out = rot[:, 0] * jnp.array([-1.0, -1.0, 0.0])  # pulling direction (cabinet -x), level
     up = jnp.array([0.0, 0.0, 1.0])
-    cab_quat = common.down_quat(_yaw(drawer[3:7]))
+    cab_quat = common.down_quat(quaternions.yaw_of_xyzw(drawer[3:7]))
     start = state.obs["proprio"]
 
     # Right arm: the handle's fin between the open fingers, pinch, pull, let go, back off.
@@ -304,7 +293,7 @@ def expert(config, si, state) -> jax.Array:
     cube = poses[0]
     h = config.cube_half
     # A cube has a quarter-turn symmetry: grip it with the wrist turned least from the drawer.
-    cube_yaw, cab_yaw = _yaw(cube[3:7]), _yaw(drawer[3:7])
+    cube_yaw, cab_yaw = quaternions.yaw_of_xyzw(cube[3:7]), quaternions.yaw_of_xyzw(drawer[3:7])
     turn = jnp.round((cube_yaw - cab_yaw) / (jnp.pi / 2)) * (jnp.pi / 2)
     grip_quat = common.down_quat(cube_yaw - turn)
     # Release over the drawer's part outside the carcass once it is expert_open out, far

@@ -40,7 +40,7 @@ import ml_collections
 import mujoco
 import numpy as np
 
-from envs_mjx import base, robot, scene
+from envs_mjx import base, quaternions, robot, scene
 from envs_mjx.tasks import common
 
 NAME = "sweep_to_dustpan"
@@ -220,11 +220,11 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
     pan_yaw = yaw + jnp.pi / 2 + spread(k_pyaw, config.pan_yaw_range)
     broom = common.free_joint_qpos(
         world(jittered(k_broom, config.broom_local, config.broom_xy_range), table),
-        common.yaw_quat_wxyz(broom_yaw),
+        quaternions.yaw_quat_wxyz(broom_yaw),
     )
     pan = common.free_joint_qpos(
         world(jittered(k_pan, config.pan_local, config.pan_xy_range), table),
-        common.yaw_quat_wxyz(pan_yaw),
+        quaternions.yaw_quat_wxyz(pan_yaw),
     )
     unit = jnp.array([1.0, 0.0, 0.0, 0.0])
     dirt = [
@@ -240,7 +240,7 @@ def inside_pan(config, pan_pose: jax.Array, points: jax.Array) -> jax.Array:
     Args:
       pan_pose: (7,) dustpan pose [xyz, quat xyzw] (frame at the plate's bottom centre).
     """
-    local = (points - pan_pose[:3]) @ common.quat_xyzw_to_matrix(
+    local = (points - pan_pose[:3]) @ quaternions.quat_to_mat_xyzw(
         pan_pose[3:7]
     )  # R^T (p - o), row-wise
     px, py = config.pan_half
@@ -255,12 +255,6 @@ def success(config, si, data, info, touch) -> jax.Array:
     del si, data, touch
     poses = info["object_pose"]
     return jnp.all(inside_pan(config, poses[1], poses[2:, :3]))
-
-
-def yaw_of(quat_xyzw: jax.Array) -> jax.Array:
-    """() heading of a body's x axis about world z."""
-    x, y, z, w = quat_xyzw
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def arc_point(center, e_x, e_y, radius, alpha) -> tuple[jax.Array, jax.Array]:
@@ -301,7 +295,7 @@ def expert(config, si, state) -> jax.Array:
     broom, pan, dirt = poses[0], poses[1], poses[2:, :2]
     table = scene.TABLE_TOP_Z
     grasp_z = broom_grasp_z(config)
-    pan_yaw = yaw_of(pan[3:7])
+    pan_yaw = quaternions.yaw_of_xyzw(pan[3:7])
     e_x = jnp.stack([jnp.cos(pan_yaw), jnp.sin(pan_yaw)])  # into the pan
     e_y = jnp.stack([-jnp.sin(pan_yaw), jnp.cos(pan_yaw)])
     hy = config.broom_head_half[1]
@@ -326,7 +320,7 @@ def expert(config, si, state) -> jax.Array:
 
     # The right hand's x axis goes along the head's long axis; the grasp weld keeps that, so
     # the hand yaw is the head yaw throughout (the handle is square: any yaw pinches it).
-    broom_yaw = yaw_of(broom[3:7])
+    broom_yaw = quaternions.yaw_of_xyzw(broom[3:7])
     right_q = common.down_quat(broom_yaw)
     b = broom[:3]
 

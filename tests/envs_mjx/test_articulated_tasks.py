@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from envs_mjx import base, registry, scene
+from envs_mjx import base, quaternions, registry, scene
 from envs_mjx.tasks import common, pick_laptop, put_item_in_drawer
 
 SMALL_OBS = {"camera_width": 8, "camera_height": 8, "num_points": 64}
@@ -48,7 +48,7 @@ def _home_data(env):
 def _place_cabinet(env, d, pos, yaw):
     cab = env.mj_model.body(DRAWER.CABINET).mocapid[0]
     d.mocap_pos[cab] = pos
-    d.mocap_quat[cab] = scene.yaw_quat(yaw)
+    d.mocap_quat[cab] = quaternions.yaw_quat_wxyz_tuple(yaw)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -113,7 +113,7 @@ def test_carry_mocap_children_matches_c_mujoco():
     m = mujoco.MjModel.from_xml_string(xml)
     d = mujoco.MjData(m)
     d.mocap_pos[0] = [0.3, 0.2, 0.1]
-    d.mocap_quat[0] = scene.yaw_quat(0.4)
+    d.mocap_quat[0] = quaternions.yaw_quat_wxyz_tuple(0.4)
     d.qpos[0] = 0.05
     mujoco.mj_kinematics(m, d)
     mx = mjx.put_model(m)
@@ -210,7 +210,7 @@ def _drop_cube(env, drawer_index, opening, yaw, seconds=1.0):
     cube_pos = d.xpos[drawer] + d.xmat[drawer].reshape(3, 3) @ spot
     adr = si.object_qpos_adr[0]
     d.qpos[adr : adr + 3] = cube_pos
-    d.qpos[adr + 3 : adr + 7] = scene.yaw_quat(yaw)
+    d.qpos[adr + 3 : adr + 7] = quaternions.yaw_quat_wxyz_tuple(yaw)
     for _ in range(int(seconds / m.opt.timestep)):
         mujoco.mj_step(m, d)
     return _poses(m, d, si.object_body)

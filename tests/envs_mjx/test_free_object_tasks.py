@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from mujoco.mjx._src import collision_driver
 
-from envs_mjx import registry, robot, scene
+from envs_mjx import quaternions, registry, robot, scene
 from envs_mjx.rollout import episode_keys
 from envs_mjx.tasks import common
 from envs_mjx.tasks import handover_item_easy as handover
@@ -58,7 +58,7 @@ def _fake_state(poses, extra, proprio=HOME_PROPRIO):
 
 def _poses_from_qpos(qpos):
     """(n, 7) free-joint qpos [xyz, wxyz] -> object poses [xyz, xyzw]."""
-    return jnp.concatenate([qpos[:, :3], robot.wxyz_to_xyzw(qpos[:, 3:])], axis=-1)
+    return jnp.concatenate([qpos[:, :3], quaternions.wxyz_to_xyzw(qpos[:, 3:])], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs_mjx import base, registry, robot, scene
+from envs_mjx import base, quaternions, registry, robot, scene
 from envs_mjx.tasks import common
 
 # Small cameras: observations are not under test here and rendering would only cost time.
@@ -125,18 +125,6 @@ def test_clamp_action():
     np.testing.assert_allclose(out[1], [0.5, 0.0, 1.0, 0, 0, 0, 1.0, 0.0])
 
 
-def test_mat_to_quat_matches_mujoco():
-    rng = np.random.default_rng(1)
-    quats = rng.normal(size=(64, 4))
-    quats /= np.linalg.norm(quats, axis=-1, keepdims=True)
-    mats = np.zeros((64, 9))
-    for i, q in enumerate(quats):
-        mujoco.mju_quat2Mat(mats[i], q)
-    got = np.asarray(base.mat_to_quat_wxyz(jnp.asarray(mats.reshape(64, 3, 3), jnp.float32)))
-    want = quats * np.sign(quats[:, :1])
-    np.testing.assert_allclose(got, want, atol=1e-5)
-
-
 def test_grasp_weld_rows_hold_in_mujoco(env):
     """Rows from grasp_weld_rows give a zero weld residual in C MuJoCo (same layout as MJX)."""
     m = env.mj_model
@@ -198,7 +186,7 @@ T = 70
 def _targets_far_from_ball():
     """(2, 8) reachable targets well clear of the ball, with turned and tilted hands."""
     tilt = jnp.array([jnp.sin(0.15), 0.0, 0.0, jnp.cos(0.15)])  # 17 deg about x
-    left_q = common.quat_xyzw_mul(common.down_quat(jnp.float32(0.5)), tilt)
+    left_q = quaternions.quat_mul_xyzw(common.down_quat(jnp.float32(0.5)), tilt)
     right_q = common.down_quat(jnp.float32(-0.4))
     return jnp.stack(
         [
@@ -225,7 +213,7 @@ def scenarios(env):
     release = jnp.concatenate([plan[:60], jnp.repeat(plan[59:60].at[:, :, 7].set(1.0), T - 60, 0)])
     open_hands = plan[:T].at[:, :, 7].set(1.0)
     tilt = jnp.array([jnp.sin(0.35), 0.0, 0.0, jnp.cos(0.35)])  # 40 deg about x
-    low_q = common.quat_xyzw_mul(common.down_quat(jnp.float32(0.0)), tilt)
+    low_q = quaternions.quat_mul_xyzw(common.down_quat(jnp.float32(0.0)), tilt)
     low = jnp.stack(
         [
             common.arm_pose(jnp.array([0.30, 0.35, 0.40]), low_q, 0.0),
