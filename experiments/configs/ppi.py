@@ -53,6 +53,15 @@ AUTHORS_REPLAN = dict(push_box=10, lift_ball=5, lift_tray=10, put_item_in_drawer
                       sweep_to_dustpan=25, handover_item_easy=20, pick_laptop=15)  # fmt: skip
 
 
+# Tasks whose policy draws its points from above the table top (data.crop_lo/hi), with
+# the points of the tracked object among the 256 a cpu-preset policy draws at reset
+# (16 resets, envs' 2048-point clouds): lift_ball's ball ~2 % of them without the crop,
+# ~8 % with it; handover's cube 0.9 points without (0.4 %), ~7.5 with (2.9 %); the
+# drawer task's cube 1.0 without, 2.6 with. Not push_box, whose target plate lies flat on
+# the table.
+ABOVE_TABLE_TASKS = ("lift_ball", "handover_item_easy", "put_item_in_drawer")
+
+
 def known_tasks() -> tuple[str, ...]:
     from envs_mjx import registry  # MuJoCo import only when a config is built
 
@@ -148,12 +157,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             num_inference_steps=0,  # 0: the model's
         )
     )
-    if task == "lift_ball":
+    if task in ABOVE_TABLE_TASKS:
         from envs_mjx.scene import TABLE_TOP_Z
 
-        # The table top is ~77 % of the cloud and says nothing about a ball to
-        # lift: draw the policy's points from above it (the ball then holds
-        # ~8 % of them instead of ~2 %).
+        # The table top is most of the cloud and says nothing about the objects to
+        # handle: draw the policy's points from above it (ABOVE_TABLE_TASKS).
         c.data.crop_lo = (0.12, -0.60, TABLE_TOP_Z + 0.01)
         c.data.crop_hi = (0.92, 0.60, 1.50)
     # > 0: experiments.train sets train.num_steps to this many passes over the training
