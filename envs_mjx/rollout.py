@@ -41,7 +41,10 @@ re-renders after the reset, for policies that do not read the cloud (the
 expert). Envs without ``step_without_cloud`` always render every step.
 
 PRNG discipline: episode ``i`` of ``rollout(..., key, ...)`` uses
-``fold_in(key, i)``, so its result does not depend on ``num_envs``; that key
+``fold_in(key, i)``, so its random draws do not depend on ``num_envs`` (its
+floating-point results can: XLA rounds vmapped physics differently at another
+batch width, and contacts grow the difference, so results reproduce for a given
+seed and batch size); that key
 is split into named keys for the reset, the policy's ``init`` and its ``act``,
 and the act key is ``fold_in``-ed with the step at which the policy is called.
 """

@@ -25,6 +25,7 @@ Compile times (lower + compile) are reported separately. A benchmark, not a test
 
 from __future__ import annotations
 
+# ruff: noqa: I001  (envs_mjx first: its XLA flags, and mujoco.mjx imported quietly)
 import argparse
 import json
 import os
@@ -34,7 +35,7 @@ import sys
 import time
 from collections.abc import Callable
 
-import envs_mjx  # noqa: F401  (first: its XLA flags, and mujoco.mjx imported quietly)
+import envs_mjx  # noqa: F401
 import jax
 import mujoco
 import mujoco.rollout

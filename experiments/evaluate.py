@@ -10,8 +10,20 @@ Per task and variant, ``--num_episodes`` episodes run as jitted batched rollouts
 compiled function), ``--batch_size`` episodes at a time, looping over batches on
 the host with a progress bar. Episode ``i`` uses ``fold_in(key(--seed), i)``
 whatever the batch size (a short last batch is padded with the next keys and
-the extra episodes dropped, so it reuses the compiled program): the results are
-a deterministic function of the seed.
+the extra episodes dropped, so it reuses the compiled program), so its scene,
+instruction and policy noise do not depend on the batch size. Its outcome can:
+XLA compiles the vmapped physics and policy differently for each batch width,
+the float rounding differs (by ~1e-7), and closed-loop contact dynamics grow
+such differences into different episodes. Results are therefore reproducible
+for a given seed AND batch size. The default batch size is the trainer's
+(``experiments.train.eval_batch_size``: the fewest batches of <= 64 episodes,
+evenly filled), so ``--num_episodes`` equal to the run's ``eval.num_episodes``
+and its ``eval.seed`` reproduce ``workdir/eval.json``.
+
+A NaN or inf in a policy input (the cloud, the hand poses or the query points)
+does not stop a rollout: the policy flags the call (``inputs_finite`` of
+``ppi_jax.policy``), and the report counts such calls per episode
+(``nonfinite_input_calls``) and in all, with a warning when there are any.
 
 Reported (``ppi_jax.evaluation`` has the exact definitions): success rate with a
 95 % Wilson interval, steps to success, the interface quality of the policy's
@@ -47,6 +59,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from typing import Any
 
 import jax
@@ -61,7 +74,7 @@ from experiments.overrides import parse_override
 from ppi_jax import evaluation
 
 DEFAULT_VARIANT = "default"
-DEFAULT_BATCH_SIZE = 32  # CPU rollouts stay <= 64 (README, known issues)
+DEFAULT_BATCH_SIZE = 32  # the CPU batch of experiments.bench_eval (CPU rollouts stay <= 64)
 DEFAULT_REPLAN_EVERY = 10
 DEFAULT_SETTLE_STEPS = 10
 DEFAULT_VIDEO_SIZE = (video.DEFAULT_WIDTH, video.DEFAULT_HEIGHT)
@@ -72,11 +85,20 @@ def load_run_config(workdir: str):
     """``workdir/config.json`` as a ConfigDict, or None when there is none."""
     import ml_collections
 
+    from ppi_jax import errors
+
     path = os.path.join(workdir, "config.json")
     if not os.path.isfile(path):
         return None
-    with open(path) as f:
-        return ml_collections.ConfigDict(json.load(f))
+    return ml_collections.ConfigDict(errors.read_json(path, "the run's config"))
+
+
+def default_batch_size(num_episodes: int) -> int:
+    """Episodes per batch when none is given: the trainer's ``eval_batch_size`` (the
+    fewest batches of <= 64 episodes, evenly filled); results depend on it."""
+    from experiments.train import eval_batch_size
+
+    return eval_batch_size(num_episodes)
 
 
 def make_env(task: str, variant: str = DEFAULT_VARIANT, run_config=None, overrides=None):
@@ -98,9 +120,9 @@ def make_env(task: str, variant: str = DEFAULT_VARIANT, run_config=None, overrid
             and data_path
             and os.path.isfile(os.path.join(data_path, "zarr.json"))
         ):
-            import zarr
+            from ppi_jax import data
 
-            env_config = zarr.open_group(data_path, mode="r").attrs.get("env_config")
+            env_config = data.open_store(data_path)[1].get("env_config")
         if env_config is None and "demos" in run_config:
             env_config = {"num_points": int(run_config.demos.num_points)}
     extra = {} if variant == DEFAULT_VARIANT else {"variant": variant}
@@ -267,6 +289,12 @@ def score_episodes(
         **env_metrics.table_contact_counts(log["table_contacts"]),
     }
     preds = interface_predictions(result["carry_log"]["carry"])
+    carry = result["carry_log"]["carry"]
+    if isinstance(carry, dict) and "inputs_finite" in carry:
+        flags = np.asarray(carry["inputs_finite"], bool).reshape(steps.shape[0], -1)
+        episodes["nonfinite_input_calls"] = np.sum(~flags, axis=1).astype(np.int64)
+    else:  # a policy that reads no observation arrays (the expert)
+        episodes["nonfinite_input_calls"] = np.zeros(steps.shape, np.int64)
     if preds is None:
         nan = np.full(steps.shape, np.nan)
         episodes.update({name: nan for name in evaluation.INTERFACE_METRICS})
@@ -310,8 +338,10 @@ def evaluate_policy(
       env: an envs_mjx env; policy: an ``envs_mjx.rollout`` policy; params: its params.
       num_episodes: episodes; episode ``i`` uses ``fold_in(key(seed), i)``.
       max_steps, replan_every: as in ``rollout_episodes``.
-      batch_size: episodes per jitted call (default min(32, num_episodes)); the
-        last batch is padded to it, so one program serves every batch.
+      batch_size: episodes per jitted call (default :func:`default_batch_size`); the
+        last batch is padded to it, so one program serves every batch. Episode ``i``'s
+        randomness does not depend on it, its float rounding does: results are
+        reproducible for a given seed and batch size (module docstring).
       settle_steps, rule: the scored segment and the keyframe rule of the
         interface metrics (``ppi_jax.evaluation``).
       progress: show a tqdm bar over batches.
@@ -324,13 +354,15 @@ def evaluate_policy(
       ``episodes``: (num_episodes,) arrays of :func:`score_episodes`;
       ``summary``: ``evaluation.summarize_episodes`` of them;
       ``wall_s``, ``first_batch_s`` (includes the compilation) and ``batch_size``;
-      ``recordings``: a list of min(record, num_episodes) recordings (when record > 0).
+      ``nonfinite_input_calls``: policy calls whose inputs held a NaN or inf (warned
+      about when > 0); ``recordings``: a list of min(record, num_episodes) recordings
+      (when record > 0).
     """
     for name, value in (("num_episodes", num_episodes), ("max_steps", max_steps),
                         ("replan_every", replan_every)):  # fmt: skip
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive int, got {value!r}")
-    batch_size = min(int(batch_size or DEFAULT_BATCH_SIZE), num_episodes)
+    batch_size = min(int(batch_size or default_batch_size(num_episodes)), num_episodes)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if isinstance(record, bool) or not isinstance(record, int) or record < 0:
@@ -364,12 +396,22 @@ def evaluate_policy(
         bar.set_postfix(success=f"{successes}/{first + keep}")
     bar.close()
     episodes = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+    nonfinite = int(episodes["nonfinite_input_calls"].sum())
+    if nonfinite:
+        bad = int(np.count_nonzero(episodes["nonfinite_input_calls"]))
+        warnings.warn(
+            f"{desc or 'evaluation'}: {nonfinite} policy call(s) in {bad} of {num_episodes} "
+            "episode(s) had NaN or inf inputs (their actions are NaN); see "
+            "episodes['nonfinite_input_calls']",
+            stacklevel=2,
+        )
     out = {
         "episodes": episodes,
         "summary": evaluation.summarize_episodes(episodes),
         "wall_s": time.perf_counter() - start,
         "first_batch_s": first_batch_s,
         "batch_size": batch_size,
+        "nonfinite_input_calls": nonfinite,
     }
     if record:
         out["recordings"] = recordings
@@ -472,9 +514,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--batch_size",
         type=int,
         default=None,
-        help=f"episodes per jitted rollout (default {DEFAULT_BATCH_SIZE})",
+        help="episodes per jitted rollout (default: as experiments.train evaluates, the "
+        "fewest batches of <= 64, evenly filled); results depend on it",
     )
-    parser.add_argument("--seed", type=int, default=0, help="episode i uses fold_in(key(seed), i)")
+    parser.add_argument(
+        "--seed", type=int, default=0,
+        help="episode i uses fold_in(key(seed), i); results are reproducible for a given "
+        "seed and batch size",
+    )  # fmt: skip
     parser.add_argument(
         "--sampler",
         choices=("ddpm", "ddim"),
@@ -567,8 +614,16 @@ def prepare(args) -> dict:
         raise ValueError("nowhere to write: pass --out or --workdir")
     if args.num_episodes < 1 or (args.batch_size is not None and args.batch_size < 1):
         raise ValueError("--num_episodes and --batch_size must be >= 1")
+    for name in ("max_steps", "steps", "replan_every"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name} must be >= 1, got {value}")
     if args.videos < 0:
         raise ValueError(f"--videos must be >= 0, got {args.videos}")
+    which = args.which
+    if which is not None and not (which in ("best", "best_success", "latest")
+                                  or str(which).isdigit()):  # fmt: skip
+        raise ValueError(f"--which must be best, best_success, latest or a step; got {which!r}")
     video_size = parse_size(args.video_size)
     if args.videos:
         video.check_video_path(f"episode.{args.video_format}")
@@ -626,6 +681,7 @@ def run(args, prepared: dict | None = None, log=print) -> list[dict]:
             "summary": result["summary"],
             "wall_s": result["wall_s"],
             "first_batch_s": result["first_batch_s"],
+            "nonfinite_input_calls": result["nonfinite_input_calls"],
             "episodes": result["episodes"],
         }
         path = write_report(prepared["out_dir"], task, variant, report)
@@ -646,13 +702,19 @@ def run(args, prepared: dict | None = None, log=print) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ppi_jax import errors
+
     args = build_parser().parse_args(argv)
     try:
         prepared = prepare(args)
     except (ValueError, FileNotFoundError) as error:  # bad flags or directories: no traceback
-        print(f"error: {error}", file=sys.stderr)
+        print(f"error: {errors.one_line(error)}", file=sys.stderr)
         return 2
-    run(args, prepared)
+    try:
+        run(args, prepared)
+    except errors.UserError as error:  # a damaged run directory, a missing step: no traceback
+        print(f"error: {errors.one_line(error)}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -7,14 +7,19 @@ envs_mjx/demos.py for the layout and the truncation rule). The same command
 gives bit-identical arrays. An existing store is never overwritten without
 --overwrite; a store left by an interrupted run with the same settings is
 resumed automatically (re-run the same command).
+
+Bad arguments, an unknown task and an existing store that is damaged or made
+with other settings stop with one ``error: ...`` line and exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from envs_mjx import demos, registry
+from ppi_jax import data, errors
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,10 +41,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_args(args) -> None:
+    """Raises errors.ArgumentError naming the first bad argument."""
+    if args.task not in registry.ALL_TASKS:
+        raise errors.ArgumentError(
+            f"--task {args.task!r}: unknown task; valid: {', '.join(registry.ALL_TASKS)}"
+        )
+    minimum = {"episodes": 1, "batch": 1, "num_points": 1, "settle_steps": 0,
+               "max_attempts": 1, "seed": 0}  # fmt: skip
+    for name, lo in minimum.items():
+        value = getattr(args, name)
+        if value is not None and value < lo:
+            raise errors.ArgumentError(f"--{name} must be >= {lo}, got {value}")
+    if (
+        os.path.exists(args.out)
+        and not args.overwrite
+        and os.path.isfile(os.path.join(args.out, "zarr.json"))
+    ):
+        data.inspect_store(args.out)  # a damaged store to be extended: say so, by name
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    overrides = {} if args.num_points is None else {"num_points": args.num_points}
-    env = registry.load(args.task, **overrides)
+    try:
+        check_args(args)
+        overrides = {} if args.num_points is None else {"num_points": args.num_points}
+        try:
+            env = registry.load(args.task, **overrides)
+        except ValueError as error:  # the env refuses an override (e.g. --num_points)
+            raise errors.ArgumentError(f"--task {args.task}: {errors.one_line(error)}") from error
+    except errors.UserError as error:
+        print(f"error: {errors.one_line(error)}", file=sys.stderr)
+        return 2
     try:
         summary = demos.generate_demos(
             env,
@@ -53,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             progress=not args.no_progress,
         )
     except FileExistsError as error:  # an existing store: say why, no traceback
-        print(f"error: {error}", file=sys.stderr)
+        print(f"error: {errors.one_line(error)}", file=sys.stderr)
         return 2
     if not summary["complete"]:
         print(

@@ -20,9 +20,12 @@ the env receives ``actions[1:]`` as ``(H - 1, 2, 8)``.
 
 The rollout carry is a dict: ``query_points (Nq, 3)`` and the interfaces of the
 latest call, ``keyposes (2, K, 8)`` and ``pointflow (K, Nq, 3)`` (the ones the
-model's variant predicts; zeros before the first call). The rollout's
+model's variant predicts; zeros before the first call), and ``inputs_finite ()``
+bool, False when that call's observation held a NaN or inf (``policy.sample``
+flags it inside the jitted rollout; its actions are then NaN). The rollout's
 ``carry_log`` thus records every prediction for ``experiments.evaluate`` to
-score against the simulator's ground truth.
+score against the simulator's ground truth, and every non-finite input for it
+to count.
 """
 
 from __future__ import annotations
@@ -108,13 +111,15 @@ def make_rollout_policy(
         carry = {"query_points": queries}
         carry.update({name: jnp.zeros(shape) for name, (shape, used) in interfaces.items()
                       if used})  # fmt: skip
+        carry["inputs_finite"] = jnp.asarray(True)
         return carry
 
     def act(params, state, carry, key):
         obs_key, sample_key = jax.random.split(key)
         obs = observation(state, carry["query_points"], cfg, obs_key, crop)
         out = policy.sample(params, obs, sample_key, sampler=sampler, steps=steps)
-        carry = {name: (out[name][0] if name in interfaces else value)
+        updated = (*interfaces, "inputs_finite")
+        carry = {name: (out[name][0] if name in updated else value)
                  for name, value in carry.items()}  # fmt: skip
         return chunk_to_env_actions(out["actions"]), carry
 

@@ -227,8 +227,13 @@ def plot(records, path: str = CHART) -> str | None:
     ax.set_xticklabels([short for _, short in paper_results.TASKS])
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
-    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(presets) + 1, fontsize=8,
-              frameon=False)
+    ax.legend(
+        loc="lower center",
+        bbox_to_anchor=(0.5, 1.0),
+        ncol=len(presets) + 1,
+        fontsize=8,
+        frameon=False,
+    )
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -251,8 +256,11 @@ def main(argv: list[str] | None = None) -> int:
             text = f.read()
         if args.check:
             if current_section(text) != section:
-                print(f"error: {args.readme}'s results section is stale; run "
-                      "python -m experiments.results_table --write_readme", file=sys.stderr)
+                print(
+                    f"error: {args.readme}'s results section is stale; run "
+                    "python -m experiments.results_table --write_readme",
+                    file=sys.stderr,
+                )
                 return 1
             return 0
     except (ValueError, OSError) as error:

@@ -35,7 +35,7 @@ import subprocess
 import sys
 import time
 import traceback
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 RESULTS_DIR = "results"
 RUNS_DIR = os.path.join("runs", "sweep")
@@ -81,7 +81,9 @@ def read_record(path: str) -> dict | None:
         with open(path) as f:
             return json.load(f)
     except json.JSONDecodeError as error:
-        raise ValueError(f"{path}: not a valid results file ({error}); delete it to rerun") from None
+        raise ValueError(
+            f"{path}: not a valid results file ({error}); delete it to rerun"
+        ) from None
 
 
 def cells_left(cells: list[Cell], results_dir: str, retry_failed: bool = False) -> list[Cell]:
@@ -314,8 +316,9 @@ def evaluate_scenes(config, workdir: str, scene_variants, episodes: int, log=pri
         )  # fmt: skip
         out[variant] = {**eval_fields(result["summary"]), "seed": scene_seed(config),
                         "wall_s": round(result["wall_s"], 1)}  # fmt: skip
-        log(f"  {variant}: {100 * result['summary']['success_rate']:.1f}% "
-            f"({result['summary']['successes']}/{episodes}) in {result['wall_s']:.0f} s")  # fmt: skip
+        s = result["summary"]
+        log(f"  {variant}: {100 * s['success_rate']:.1f}% ({s['successes']}/{episodes}) "
+            f"in {result['wall_s']:.0f} s")  # fmt: skip
     return out
 
 
@@ -380,11 +383,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="cpu", help="cpu | simple | paper | paper_long")
     p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
                    help=f"closed-loop episodes per cell (default {DEFAULT_EPISODES})")  # fmt: skip
-    p.add_argument("--scene_variants", nargs="*", default=[],
-                   help="generalisation scenes (envs_mjx.variants names, groups or 'all') "
-                   "to evaluate each cell on too")
-    p.add_argument("--scene_episodes", type=int, default=0,
-                   help="episodes per generalisation scene (0: --episodes)")
+    p.add_argument(
+        "--scene_variants",
+        nargs="*",
+        default=[],
+        help="generalisation scenes (envs_mjx.variants names, groups or 'all') "
+        "to evaluate each cell on too",
+    )
+    p.add_argument(
+        "--scene_episodes",
+        type=int,
+        default=0,
+        help="episodes per generalisation scene (0: --episodes)",
+    )
     p.add_argument("--results", default=RESULTS_DIR, help=f"results root (default {RESULTS_DIR})")
     p.add_argument("--runs", default=RUNS_DIR, help=f"run directories (default {RUNS_DIR})")
     p.add_argument("--retry_failed", action="store_true", help="rerun cells that failed")
@@ -451,7 +462,8 @@ def main(argv: list[str] | None = None) -> int:
             lo, hi = record["success_ci95"]
             print(f"[{i}/{len(left)}] {cell.name}: {100 * record['success_rate']:.1f}% "
                   f"(95% CI {100 * lo:.0f}-{100 * hi:.0f}, {record['episodes']} episodes) "
-                  f"in {_fmt_s(seconds)} -> {result_path(args.results, cell)}", flush=True)  # fmt: skip
+                  f"in {_fmt_s(seconds)} -> {result_path(args.results, cell)}",
+                  flush=True)  # fmt: skip
         else:
             failures += 1
             print(f"[{i}/{len(left)}] {cell.name}: FAILED ({record['error']}) -> "

@@ -12,12 +12,14 @@ directory alone (``ppi_jax.policy.load_policy``), roll out
 ``config.eval.num_episodes`` episodes with ``envs_mjx.rollout`` and print the
 success rate with a 95 % Wilson interval; ``workdir/eval.json`` keeps it.
 The config is checked before any work: unknown keys or bad values stop with
-a message naming them.
+a message naming them, and so does a store of another task (its ``task``
+attribute), a damaged store or run directory, or a resumed run whose store
+changed since its first checkpoint (``workdir/store.json``): one ``error: ...``
+line and exit status 2 (``ppi_jax.errors``); a traceback means a bug.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -29,12 +31,19 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from experiments.configs import ppi as ppi_configs
+from ppi_jax import errors
 from ppi_jax.evaluation import wilson_interval  # noqa: F401  (re-exported)
 
 CONFIG_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "ppi.py")
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", f"{CONFIG_FILE}:{ppi_configs.DEFAULT_ARG}", "training config (file:arg)"
-)
+# Without --config, ml_collections loads the default config, overrides included, while
+# the flag is defined: a misspelt --config.x.y fails here, and main() reports it.
+_CONFIG_ERROR: Exception | None = None
+try:
+    _CONFIG = config_flags.DEFINE_config_file(
+        "config", f"{CONFIG_FILE}:{ppi_configs.DEFAULT_ARG}", "training config (file:arg)"
+    )
+except (AttributeError, KeyError, TypeError, ValueError) as _error:
+    _CONFIG, _CONFIG_ERROR = None, _error
 _WORKDIR = flags.DEFINE_string("workdir", "", "run directory (default: runs/<config.run_name>)")
 _EVAL = flags.DEFINE_bool("eval", True, "evaluate closed loop after training")
 
@@ -45,11 +54,15 @@ def validate(config: ml_collections.ConfigDict) -> None:
     from ppi_jax import train
 
     if "task" not in config or config.task not in ppi_configs.known_tasks():
-        raise ValueError(f"config.task={config.get('task')!r}; valid: {ppi_configs.known_tasks()}")
+        raise errors.ConfigError(
+            f"config.task={config.get('task')!r}; valid: {ppi_configs.known_tasks()}"
+        )
     reference = ppi_configs.get_config(f"{config.task},cpu")
     extra = sorted(set(config.keys()) - set(reference.keys()))
     if extra:
-        raise ValueError(f"unknown config key(s) {extra}; valid: {sorted(reference.keys())}")
+        raise errors.ConfigError(
+            f"unknown config key(s) {extra}; valid: {sorted(reference.keys())}"
+        )
     for section in ("demos", "eval"):
         train.check_keys(config[section], reference[section], f"{section}.")
     train.validate_config(config)
@@ -57,7 +70,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     for name in ("num_episodes", "batch", "settle_steps", "num_points"):
         _positive_int(d[name], f"demos.{name}")
     if d.num_points < config.model.num_points:
-        raise ValueError(
+        raise errors.ConfigError(
             f"config.demos.num_points={d.num_points} < model.num_points="
             f"{config.model.num_points}: the trainer subsamples the stored clouds"
         )
@@ -65,40 +78,68 @@ def validate(config: ml_collections.ConfigDict) -> None:
         _positive_int(e[name], f"eval.{name}")
     epochs = config.train_epochs
     if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 0:
-        raise ValueError(f"config.train_epochs must be an int >= 0, got {epochs!r}")
+        raise errors.ConfigError(f"config.train_epochs must be an int >= 0, got {epochs!r}")
     if e.replan_every >= config.model.horizon:
-        raise ValueError(
+        raise errors.ConfigError(
             f"config.eval.replan_every={e.replan_every} must be < model.horizon="
             f"{config.model.horizon} (index 0 of a chunk is the current pose)"
         )
     if e.which not in ("best", "best_success", "latest"):
-        raise ValueError(f"config.eval.which={e.which!r}; valid: best, best_success, latest")
+        raise errors.ConfigError(
+            f"config.eval.which={e.which!r}; valid: best, best_success, latest"
+        )
     if e.which == "best_success" and not config.train.eval_every:
-        raise ValueError(
+        raise errors.ConfigError(
             "config.eval.which='best_success' needs config.train.eval_every > 0 "
             "(success is only known for checkpoints evaluated during training)"
         )
     _positive_int(e.train_episodes, "eval.train_episodes")
     if e.sampler not in ("", "ddpm", "ddim"):
-        raise ValueError(f"config.eval.sampler={e.sampler!r}; valid: '', ddpm, ddim")
+        raise errors.ConfigError(f"config.eval.sampler={e.sampler!r}; valid: '', ddpm, ddim")
     for name in ("max_steps", "num_inference_steps", "seed"):
         if not isinstance(e[name], int) or e[name] < 0:
-            raise ValueError(f"config.eval.{name} must be an int >= 0, got {e[name]!r}")
+            raise errors.ConfigError(f"config.eval.{name} must be an int >= 0, got {e[name]!r}")
 
 
 def _positive_int(value, name: str) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"config.{name} must be a positive int, got {value!r}")
+        raise errors.ConfigError(f"config.{name} must be a positive int, got {value!r}")
 
 
 # ------------------------------------------------------------------------- steps
 def committed_episodes(path: str) -> int:
-    """Episodes committed in a demo store (0 if there is none)."""
-    import zarr
+    """Episodes committed in a demo store (0 if there is none).
 
-    if not os.path.isfile(os.path.join(path, "zarr.json")):
+    An existing store is checked first (``ppi_jax.data.inspect_store``: format,
+    array lengths, chunk files); a damaged one raises errors.StoreError naming it.
+    """
+    from ppi_jax import data
+
+    if not os.path.exists(path):
         return 0
-    return int(zarr.open_group(path, mode="r").attrs.get("num_episodes", 0))
+    return len(data.inspect_store(path)["episode_ends"])
+
+
+def check_store_task(config, env=None) -> None:
+    """Refuses a store made in another task than the one the run trains and evaluates.
+
+    The task is the env's (``env.name``) when one is given, else ``config.task``;
+    the store's is its ``task`` attribute. No store yet: nothing to check.
+    """
+    from ppi_jax import data
+
+    path = config.data.path
+    if not os.path.exists(path):
+        return
+    stored = data.open_store(path)[1].get("task")
+    wanted = env.name if env is not None else config.task
+    if stored != wanted:
+        held = "no task attribute" if stored is None else f"{stored!r} demonstrations"
+        raise errors.StoreError(
+            f"{path} holds {held} but the run trains {wanted!r} (config.task): point "
+            f"--config.data.path at a {wanted} store (a path with no store is generated "
+            "there), or use the config of the store's task"
+        )
 
 
 def with_epoch_budget(config):
@@ -110,11 +151,9 @@ def with_epoch_budget(config):
     """
     if not config.train_epochs:
         return config
-    import zarr
-
     from ppi_jax import data
 
-    ends = np.asarray(zarr.open_group(config.data.path, mode="r")["meta/episode_ends"][:])
+    ends = np.asarray(data.inspect_store(config.data.path)["episode_ends"])
     lengths = np.diff(np.concatenate([[0], ends]))
     train_eps, _ = data.split_episodes(len(ends), config.data.val_fraction, int(config.seed))
     frames = int(lengths[train_eps].sum())
@@ -173,7 +212,7 @@ def evaluate(config, workdir: str, env=None, log=print) -> dict:
     The same code path as ``python -m experiments.evaluate`` (``evaluate_policy``),
     in batches of :func:`eval_batch_size`; besides the success rate the report has
     the harness's steps to success, interface errors and hand-table contacts, and
-    the returned dict also the harness's whole ``summary``.
+    under ``summary`` the harness's whole summary.
     """
     from experiments import evaluate as harness
     from ppi_jax.evaluation import keyframe_rule
@@ -205,15 +244,15 @@ def evaluate(config, workdir: str, env=None, log=print) -> dict:
         **{k: summary[k] for k in ("mean_steps_to_success", "pointflow_error",
                                    "keypose_pos_error", "keypose_rot_error",
                                    "table_contacts_per_episode")},
+        "summary": summary,  # the harness's whole summary (medians, counts)
     }  # fmt: skip
-    with open(os.path.join(workdir, "eval.json"), "w") as f:
-        json.dump(report, f, indent=2)
+    errors.write_json_atomic(os.path.join(workdir, "eval.json"), report, indent=2)
     log(
         f"{config.task}: success {100 * report['success_rate']:.1f}% "
         f"({summary['successes']}/{summary['num_episodes']}, "
         f"95% CI {100 * lo:.0f}-{100 * hi:.0f}%) in {wall:.0f} s"
     )
-    return {**report, "summary": summary}
+    return report
 
 
 # The in-training evaluations draw their episodes from this offset of eval.seed, so
@@ -273,7 +312,9 @@ def run(config, workdir: str, *, do_eval: bool = True, env=None, log=print) -> d
 
     validate(config)
     start = time.perf_counter()
+    check_store_task(config, env)
     ensure_demos(config, env=env, log=log)
+    check_store_task(config, env)
     if config.train_epochs:
         config = with_epoch_budget(config)
         log(f"{config.train_epochs} epochs of the training split: {config.train.num_steps} steps")
@@ -297,21 +338,59 @@ def run(config, workdir: str, *, do_eval: bool = True, env=None, log=print) -> d
     return out
 
 
+def _config_flag_error(error: BaseException, argv) -> str:
+    """One line for a --config flag that does not parse, with ml_collections' suggestion."""
+    inner = error
+    while inner.args and isinstance(inner.args[0], BaseException):
+        inner = inner.args[0]  # AttributeError(KeyError("'key'\nDid you mean ..."))
+    if isinstance(inner, KeyError) and inner.args:
+        text = errors.one_line(str(inner.args[0]))  # "'key' Did you mean ...?"
+        key = text.split("'")[1] if text.count("'") >= 2 else ""
+        flags_given = [a.split("=", 1)[0] for a in argv if a.lstrip("-").startswith("config.")]
+        flag = next((f for f in flags_given if key in f.lstrip("-").split(".")[1:]), None)
+        where = f" in {flag}" if flag else ""
+        hint = text.split("' ", 1)[1] if "' " in text else ""
+        return f"unknown config key {key!r}{where}" + (f": {hint}" if hint else "")
+    lines = [line.strip() for line in str(inner).splitlines() if line.strip()]
+    if any(line.startswith("Traceback") for line in lines):
+        # A config file that raised: its flag, then the exception's last line.
+        return f"{lines[0].split(': Error whilst', 1)[0]}: {lines[-1]}"
+    return " ".join(lines)
+
+
+def parse_flags(argv):
+    """absl's flag parsing, with a bad --config flag reported as one ``error:`` line (exit 2)."""
+    from absl import flags
+
+    try:
+        if _CONFIG_ERROR is not None:
+            raise _CONFIG_ERROR
+        return flags.FLAGS(argv)
+    except (flags.Error, AttributeError, KeyError, TypeError, ValueError) as error:
+        print(f"error: {_config_flag_error(error, argv)}", file=sys.stderr)
+        sys.exit(2)
+
+
 def main(argv) -> int:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     # Orbax logs every save and restore at INFO through absl; keep the console readable.
     logging.set_verbosity(logging.WARNING)
-    config = _CONFIG.value
-    workdir = _WORKDIR.value or os.path.join("runs", config.run_name)
+    try:  # ml_collections raises a config file's loading error on first use
+        config = _CONFIG.value
+        config.keys()
+        workdir = _WORKDIR.value or os.path.join("runs", config.run_name)
+    except (OSError, AttributeError, KeyError, TypeError, ValueError) as error:
+        print(f"error: --config: {_config_flag_error(error, sys.argv)}", file=sys.stderr)
+        return 2
     try:
         validate(config)
-    except ValueError as error:  # a bad config: the message names the key
-        print(f"error: {error}", file=sys.stderr)
+        run(config, workdir, do_eval=_EVAL.value)
+    except errors.UserError as error:  # a bad config, store or run directory: named
+        print(f"error: {errors.one_line(error)}", file=sys.stderr)
         return 2
-    run(config, workdir, do_eval=_EVAL.value)
     return 0
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=parse_flags)

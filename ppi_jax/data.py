@@ -39,6 +39,7 @@ records how long the consumer waited for them.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import queue
@@ -50,8 +51,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import zarr
+from zarr.core.sync import sync
 
-from ppi_jax import labels, normalize
+from ppi_jax import errors, labels, normalize
 
 FORMAT_NAME = "ppi_jax.envs_mjx.demos"
 FORMAT_VERSION = 1
@@ -93,6 +95,156 @@ def label_settings(model_cfg, data_cfg) -> LabelSettings:
 
 
 # ----------------------------------------------------------------------------- reading
+# Arrays every frame of a demonstration sets to values other than zarr's fill value
+# (0): zarr writes no file for a chunk that holds only the fill value and reads an
+# absent chunk back as zeros, so a missing chunk of these is a lost file. Other arrays
+# (joint_pos, grasp flags, instruction ids, ...) may hold only zeros over a whole
+# chunk, and their absent chunks are read as zeros, as zarr defines.
+ALWAYS_WRITTEN = (
+    "data/points",
+    "data/proprio",
+    "data/action",
+    "data/joint_vel",
+    "data/object_pose",
+    "meta/episode_ends",
+)
+
+
+def open_store(path: str) -> tuple[zarr.Group, dict]:
+    """Opens a demonstration store read-only and checks its format.
+
+    Returns:
+      (root group, root attributes).
+    Raises:
+      errors.MissingStoreError: nothing at ``path``.
+      errors.StoreError: unreadable zarr metadata, another format or format version
+        (the message names the path).
+    """
+    if not os.path.exists(path):
+        raise errors.MissingStoreError(
+            f"{path}: no demonstration store here (generate one with "
+            "`python -m experiments.generate_demos --task TASK --episodes N --out PATH`)"
+        )
+    try:
+        root = zarr.open_group(path, mode="r")
+        attrs = dict(root.attrs)
+    except Exception as e:  # zarr raises several unrelated types for unreadable metadata
+        raise errors.StoreError(
+            f"{path}: not a readable zarr store ({type(e).__name__}: {errors.one_line(e)})"
+        ) from e
+    if attrs.get("format") != FORMAT_NAME:
+        raise errors.StoreError(
+            f"{path}: not a {FORMAT_NAME} store (attribute format={attrs.get('format')!r})"
+        )
+    if attrs.get("format_version") != FORMAT_VERSION:
+        raise errors.StoreError(
+            f"{path}: format_version {attrs.get('format_version')!r}, this reader reads "
+            f"version {FORMAT_VERSION}; regenerate the store"
+        )
+    return root, attrs
+
+
+def _chunk_exists(array, key: str) -> bool:
+    store_path = array.store_path
+    full = f"{store_path.path}/{key}" if store_path.path else key
+    root = getattr(store_path.store, "root", None)
+    if root is not None:  # a LocalStore: one stat per chunk
+        return os.path.exists(os.path.join(str(root), full))
+    return bool(sync(store_path.store.exists(full)))
+
+
+def missing_chunks(array, rows: int) -> list[str]:
+    """Keys of the chunk (or shard) files covering the first ``rows`` rows that are absent."""
+    if rows <= 0 or array.ndim == 0:
+        return []
+    grid = array.shards or array.chunks
+    counts = [-(-rows // grid[0])] + [
+        -(-s // c) for s, c in zip(array.shape[1:], grid[1:], strict=True)
+    ]
+    keys = (array.metadata.encode_chunk_key(c) for c in itertools.product(*map(range, counts)))
+    return [key for key in keys if not _chunk_exists(array, key)]
+
+
+def inspect_store(path: str) -> dict[str, Any]:
+    """Checks a store's layout and files without reading its frames.
+
+    Checks the format (:func:`open_store`), that the required arrays exist, that
+    the committed episode count (attribute ``num_episodes``, else the length of
+    ``meta/episode_ends``) fits ``episode_ends``, that every ``data/`` array holds
+    the committed frames and every ``meta/`` array the committed episodes, and that
+    every chunk file of the :data:`ALWAYS_WRITTEN` arrays covering them is present
+    (a few hundred file checks for a large store). A store with no committed
+    episode passes (an interrupted writer's first batch).
+
+    Returns:
+      ``root``, ``attrs``, ``groups`` ({"data": {name: array}, "meta": ...}),
+      ``episode_ends`` (E,) int64 of the committed episodes, ``num_frames``.
+    Raises:
+      errors.MissingStoreError, errors.StoreError naming the path and the problem.
+    """
+    root, attrs = open_store(path)
+    try:
+        groups = {name: dict(root[name].arrays()) for name in ("data", "meta")}
+    except KeyError as e:
+        raise errors.StoreError(f"{path}: corrupt store, group {e} is missing") from e
+    except Exception as e:
+        raise errors.StoreError(
+            f"{path}: corrupt store, unreadable array metadata ({type(e).__name__}: "
+            f"{errors.one_line(e)})"
+        ) from e
+    missing = [k for k in REQUIRED_DATA if k not in groups["data"]]
+    if "episode_ends" not in groups["meta"]:
+        missing.append("meta/episode_ends")
+    if missing:
+        raise errors.StoreError(f"{path}: corrupt store, missing arrays {missing}")
+    ends_array = groups["meta"]["episode_ends"]
+    num_episodes = int(attrs.get("num_episodes", ends_array.shape[0]))
+    if not 0 <= num_episodes <= ends_array.shape[0]:
+        raise errors.StoreError(
+            f"{path}: corrupt or empty store: attributes commit {num_episodes} episodes, "
+            f"episode_ends has {ends_array.shape[0]}"
+        )
+    _check_chunks(path, "meta/episode_ends", ends_array, num_episodes)
+    try:
+        ends = np.asarray(ends_array[:num_episodes], np.int64)
+    except Exception as e:  # unreadable chunks: codec errors, truncated files
+        raise errors.StoreError(
+            f"{path}: corrupt store, reading meta/episode_ends failed ({type(e).__name__}: "
+            f"{errors.one_line(e)})"
+        ) from e
+    if np.any(np.diff(np.concatenate([[0], ends])) < 2):
+        raise errors.StoreError(
+            f"{path}: corrupt or empty store: episode_ends {ends.tolist()} has an episode "
+            "shorter than 2 frames"
+        )
+    num_frames = int(ends[-1]) if num_episodes else 0
+    for group, rows, unit in (("data", num_frames, "frames"), ("meta", num_episodes, "rows")):
+        for name, array in sorted(groups[group].items()):
+            if array.ndim == 0 or array.shape[0] < rows:
+                have = array.shape[0] if array.ndim else "no"
+                need = "episode_ends needs" if group == "data" else "the store commits"
+                raise errors.StoreError(
+                    f"{path}: corrupt or empty store: {group}/{name} has {have} {unit}, "
+                    f"{need} {rows}"
+                )
+            if f"{group}/{name}" in ALWAYS_WRITTEN:
+                _check_chunks(path, f"{group}/{name}", array, rows)
+    return {"root": root, "attrs": attrs, "groups": groups, "episode_ends": ends,
+            "num_frames": num_frames}  # fmt: skip
+
+
+def _check_chunks(path: str, name: str, array, rows: int) -> None:
+    missing = missing_chunks(array, rows)
+    if missing:
+        shown = ", ".join(missing[:3]) + (
+            f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+        )
+        raise errors.StoreError(
+            f"{path}: corrupt store: {name} lacks chunk file(s) {shown} within its "
+            f"{rows} committed rows (zarr would read them as zeros); regenerate the store"
+        )
+
+
 def read_store(path: str) -> dict[str, Any]:
     """Reads a demonstration store into memory.
 
@@ -101,70 +253,53 @@ def read_store(path: str) -> dict[str, Any]:
     Returns:
       ``data``: name -> (T, ...) numpy arrays (the committed frames only);
       ``meta``: name -> (E,) arrays; ``attrs``: root attributes;
-      ``episode_ends``: (E,) int64.
+      ``episode_ends``: (E,) int64; ``arrays``: ``"data/<name>"`` / ``"meta/<name>"``
+      -> ``{"frame_shape", "dtype"}`` of every array of the store.
     Raises:
-      FileNotFoundError: nothing at ``path``.
-      ValueError: not a demo store, another format version, no episodes, missing
-        arrays or inconsistent lengths, unreadable chunks. The message names the
-        path and the problem.
+      errors.MissingStoreError (a FileNotFoundError): nothing at ``path``.
+      errors.StoreError (a ValueError): not a demo store, another format version, no
+        episodes, missing arrays or chunk files, inconsistent lengths, unreadable
+        chunks (:func:`inspect_store`). The message names the path and the problem.
     """
-    if not os.path.exists(path):
-        raise FileNotFoundError(
-            f"{path}: no demonstration store here (generate one with "
-            "`python -m experiments.generate_demos --task TASK --episodes N --out PATH`)"
-        )
+    info = inspect_store(path)
+    groups, attrs, ends = info["groups"], info["attrs"], info["episode_ends"]
+    num_episodes, num_frames = len(ends), info["num_frames"]
+    if num_episodes == 0:
+        raise errors.StoreError(f"{path}: corrupt or empty store: it holds no episodes")
     try:
-        root = zarr.open_group(path, mode="r")
-        attrs = dict(root.attrs)
-    except Exception as e:  # zarr raises several unrelated types for unreadable metadata
-        raise ValueError(f"{path}: not a readable zarr store ({type(e).__name__}: {e})") from e
-    if attrs.get("format") != FORMAT_NAME:
-        raise ValueError(
-            f"{path}: not a {FORMAT_NAME} store (attribute format={attrs.get('format')!r})"
-        )
-    if attrs.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
-            f"{path}: format_version {attrs.get('format_version')!r}, this reader reads "
-            f"version {FORMAT_VERSION}; regenerate the store"
-        )
-    try:
-        groups = {name: dict(root[name].arrays()) for name in ("data", "meta")}
-    except KeyError as e:
-        raise ValueError(f"{path}: corrupt store, group {e} is missing") from e
-    missing = [k for k in REQUIRED_DATA if k not in groups["data"]]
-    if "episode_ends" not in groups["meta"]:
-        missing.append("meta/episode_ends")
-    if missing:
-        raise ValueError(f"{path}: corrupt store, missing arrays {missing}")
-    try:
-        ends_all = np.asarray(groups["meta"]["episode_ends"][:], np.int64)
-        # The attribute counter is the commit record of an interrupted writer.
-        num_episodes = int(attrs.get("num_episodes", ends_all.shape[0]))
-        if num_episodes > ends_all.shape[0]:
-            raise ValueError(
-                f"attributes commit {num_episodes} episodes, episode_ends has {ends_all.shape[0]}"
-            )
-        ends = ends_all[:num_episodes]
-        if num_episodes == 0:
-            raise ValueError("it holds no episodes")
-        if np.any(np.diff(np.concatenate([[0], ends])) < 2):
-            raise ValueError(f"episode_ends {ends.tolist()} has an episode shorter than 2 frames")
-        num_frames = int(ends[-1])
-        data = {}
-        for name in REQUIRED_DATA:
-            array = groups["data"][name]
-            if array.shape[0] < num_frames:
-                raise ValueError(
-                    f"data/{name} has {array.shape[0]} frames, episode_ends needs {num_frames}"
-                )
-            data[name] = np.asarray(array[:num_frames])
+        data = {name: np.asarray(groups["data"][name][:num_frames]) for name in REQUIRED_DATA}
         meta = {name: np.asarray(a[:num_episodes]) for name, a in groups["meta"].items()}
-    except ValueError as e:
-        raise ValueError(f"{path}: corrupt or empty store: {e}") from e
     except Exception as e:  # unreadable chunks: codec errors, truncated files
-        raise ValueError(f"{path}: corrupt store, reading failed ({type(e).__name__}: {e})") from e
+        raise errors.StoreError(
+            f"{path}: corrupt store, reading failed ({type(e).__name__}: {errors.one_line(e)})"
+        ) from e
     _check_frame_shapes(path, data)
-    return {"data": data, "meta": meta, "attrs": attrs, "episode_ends": ends}
+    arrays = {
+        f"{group}/{name}": {"frame_shape": list(a.shape[1:]), "dtype": str(a.dtype)}
+        for group in ("data", "meta")
+        for name, a in sorted(groups[group].items())
+    }
+    return {"data": data, "meta": meta, "attrs": attrs, "episode_ends": ends, "arrays": arrays}
+
+
+def store_identity(store: dict) -> dict[str, Any]:
+    """What a training run records of its store (:func:`read_store` output).
+
+    The task, the committed episodes and frames, every array's frame shape and
+    dtype, and sha256 digests of the episode ends and of the root attributes. A
+    store extended, truncated or regenerated with other settings has another
+    identity; the same store moved elsewhere keeps it.
+    """
+    ends = np.asarray(store["episode_ends"], "<i8")
+    attrs_text = json.dumps(store["attrs"], sort_keys=True, default=str)
+    return {
+        "task": store["attrs"].get("task"),
+        "num_episodes": int(ends.shape[0]),
+        "num_frames": int(ends[-1]) if ends.size else 0,
+        "arrays": store.get("arrays", {}),
+        "episode_ends_sha256": hashlib.sha256(ends.tobytes()).hexdigest(),
+        "attrs_sha256": hashlib.sha256(attrs_text.encode()).hexdigest(),
+    }
 
 
 def _check_frame_shapes(path: str, data: dict) -> None:
@@ -178,11 +313,11 @@ def _check_frame_shapes(path: str, data: dict) -> None:
     }
     for name, shape in expected.items():
         if data[name].shape[1:] != shape:
-            raise ValueError(
+            raise errors.StoreError(
                 f"{path}: data/{name} frames have shape {data[name].shape[1:]}, expected {shape}"
             )
     if data["object_pose"].ndim != 3 or data["object_pose"].shape[2] != 7:
-        raise ValueError(
+        raise errors.StoreError(
             f"{path}: data/object_pose frames have shape {data['object_pose'].shape[1:]}, "
             "expected (n_objects, 7)"
         )
@@ -288,7 +423,7 @@ def compute_labels(store: dict, settings: LabelSettings, path: str = "") -> dict
     attrs, data = store["attrs"], store["data"]
     tracked = int(attrs.get("tracked_object", 0))
     if not 0 <= tracked < data["object_pose"].shape[1]:
-        raise ValueError(
+        raise errors.StoreError(
             f"{path}: tracked_object={tracked} but the store has "
             f"{data['object_pose'].shape[1]} objects"
         )
@@ -302,7 +437,7 @@ def compute_labels(store: dict, settings: LabelSettings, path: str = "") -> dict
         try:
             lab = episode_labels(frames, settings, tracked, rng)
         except ValueError as err:
-            raise ValueError(f"{path}: episode {e}: {err}") from err
+            raise errors.StoreError(f"{path}: episode {e}: {err}") from err
         lo, hi, flo, fhi = _episode_bounds(frames, lab)
         for name, value in (
             *lab.items(),
@@ -388,7 +523,7 @@ def split_episodes(num_episodes: int, val_fraction: float, seed: int):
     ``val_fraction > 0`` and ``E >= 2``; training keeps at least one.
     """
     if not 0.0 <= val_fraction < 1.0:
-        raise ValueError(f"data.val_fraction={val_fraction} must be in [0, 1)")
+        raise errors.ConfigError(f"data.val_fraction={val_fraction} must be in [0, 1)")
     num_val = int(round(val_fraction * num_episodes))
     if val_fraction > 0 and num_episodes >= 2:
         num_val = max(num_val, 1)
@@ -413,13 +548,13 @@ def fit_normalizer(
     if mode == "crop":
         env_config = attrs.get("env_config") or {}
         if "crop_lo" not in env_config or "crop_hi" not in env_config:
-            raise ValueError(
+            raise errors.ConfigError(
                 "data.normalizer='crop' needs crop_lo/crop_hi in the store's env_config"
             )
         return normalize.from_bounds(
             env_config["crop_lo"], env_config["crop_hi"], feats.min(0), feats.max(0)
         )
-    raise ValueError(f"data.normalizer={mode!r}; valid: {NORMALIZER_MODES}")
+    raise errors.ConfigError(f"data.normalizer={mode!r}; valid: {NORMALIZER_MODES}")
 
 
 def colors_to_features(colors: np.ndarray) -> np.ndarray:
@@ -454,6 +589,7 @@ class Dataset(NamedTuple):
     lang_dim: int
     crop: tuple | None  # ((3,), (3,)) policy-input crop box, or None
     attrs: dict
+    identity: dict | None = None  # store_identity() of the store read
 
 
 def input_crop(data_cfg) -> tuple | None:
@@ -467,7 +603,7 @@ def input_crop(data_cfg) -> tuple | None:
     if not lo and not hi:
         return None
     if len(lo) != 3 or len(hi) != 3 or any(a >= b for a, b in zip(lo, hi, strict=True)):
-        raise ValueError(
+        raise errors.ConfigError(
             f"data.crop_lo={lo} / data.crop_hi={hi} must be 3 numbers each with lo < hi, "
             "or both empty"
         )
@@ -489,12 +625,12 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
     data = store["data"]
     n = data["points"].shape[1]
     if int(model_cfg.num_points) > n:
-        raise ValueError(
+        raise errors.ConfigError(
             f"{path}: frames have {n} points but model.num_points={model_cfg.num_points}; "
             "generate demos with more points (--num_points) or lower model.num_points"
         )
     if int(model_cfg.feature_dim) != 3:
-        raise ValueError(
+        raise errors.ConfigError(
             f"features are the stored colours (3 channels); model.feature_dim="
             f"{model_cfg.feature_dim}, expected 3"
         )
@@ -502,7 +638,7 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
     instructions = np.asarray(store["meta"].get("instruction", np.zeros(len(ends))), np.int64)
     num_instr = max(len(store["attrs"].get("instructions", [])), int(instructions.max()) + 1)
     if num_instr > int(model_cfg.lang_dim):
-        raise ValueError(
+        raise errors.ConfigError(
             f"{path}: {num_instr} instructions do not fit a one-hot of "
             f"model.lang_dim={model_cfg.lang_dim}"
         )
@@ -534,6 +670,7 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
         lang_dim=int(model_cfg.lang_dim),
         crop=input_crop(data_cfg),
         attrs=store["attrs"],
+        identity=store_identity(store),
     )
 
 
@@ -605,7 +742,7 @@ def train_frames_at(ds: Dataset, step: int, batch_size: int, seed: int) -> np.nd
     """(B,) frames of training step ``step``: epoch-wise seeded shuffles."""
     per_epoch = num_batches(len(ds.train_frames), batch_size)
     if per_epoch < 1:
-        raise ValueError(
+        raise errors.ConfigError(
             f"{ds.path}: {len(ds.train_frames)} training frames are fewer than one batch of "
             f"{batch_size}"
         )

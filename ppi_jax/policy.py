@@ -17,7 +17,10 @@ Training targets (added to ``obs`` to make a ``batch``):
 
 ``sample`` returns ``{"actions": (B,2,H,8), "keyposes": (B,2,K,8),
 "pointflow": (B,K,Nq,3)}`` (the keys the variant predicts; ``actions`` always)
-with unit quaternions and openness in [0, 1].
+with unit quaternions and openness in [0, 1], and ``inputs_finite`` (B,) bool.
+A NaN or inf in an observation raises ValueError naming the input when
+``sample`` is called eagerly; under jit / vmap it sets that row's
+``inputs_finite`` to False (``check_finite_inputs``).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from ppi_jax import diffusion, geometry, normalize, presets
+from ppi_jax import diffusion, errors, geometry, normalize, presets
 from ppi_jax.model import PPIDenoiser
 
 OBS_KEYS = ("points", "features", "proprio", "query_points", "lang")
@@ -68,6 +71,12 @@ def check_batch(cfg, batch: dict, with_targets: bool) -> int:
     """Raises ValueError listing every missing key or wrong shape; returns B."""
     if "points" not in batch:
         raise ValueError(f"batch lacks 'points'; has keys {sorted(batch)}")
+    if len(batch["points"].shape) != 3:
+        raise ValueError(
+            f"points: expected (B, {cfg.num_points}, 3), batch first, got "
+            f"{tuple(batch['points'].shape)}; one observation needs a leading batch axis "
+            "(e.g. points[None])"
+        )
     b = batch["points"].shape[0]
     problems = []
     for key, shape in expected_shapes(cfg, b, with_targets).items():
@@ -243,8 +252,15 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
         return loss_terms(cfg, out, targets)
 
     def sample(params, obs, key, *, sampler=None, steps=None, eta=0.0):
-        """Samples actions (and interfaces) for a batch of observations."""
+        """Samples actions (and interfaces) for a batch of observations.
+
+        Non-finite inputs: called eagerly (concrete arrays), a NaN or inf in any
+        observation raises ValueError naming the input; under jit / vmap (a
+        rollout) the output's ``inputs_finite`` (B,) is False for such rows, whose
+        predictions are then NaN too.
+        """
         b = check_batch(cfg, obs, with_targets=False)
+        inputs_finite = check_finite_inputs(obs)
         sampler = sampler or dcfg.sampler
         steps = steps or dcfg.num_inference_steps
         o = _normalise_obs(nrm, obs)
@@ -315,9 +331,32 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
             )
         if use_pf:
             result["pointflow"] = normalize.unnormalize_positions(nrm, aux["pointflow"])
+        result["inputs_finite"] = inputs_finite
         return result
 
     return Policy(cfg, normalizer, module, init, loss, sample)
+
+
+def check_finite_inputs(obs: dict) -> jax.Array:
+    """(B,) bool: every observation input of the row is finite (``OBS_KEYS``).
+
+    With concrete inputs (an eager call) a non-finite value raises ValueError
+    naming the input; traced inputs (jit, vmap) are only flagged, for the caller
+    to count (the evaluation harness does).
+    """
+    names = [k for k in OBS_KEYS if k in obs]
+    per_input = {
+        k: jnp.all(jnp.isfinite(obs[k]).reshape(obs[k].shape[0], -1), axis=-1) for k in names
+    }
+    if not any(isinstance(obs[k], jax.core.Tracer) for k in names):
+        bad = [k for k in names if not bool(jnp.all(per_input[k]))]
+        if bad:
+            rows = sorted({int(i) for k in bad for i in jnp.flatnonzero(~per_input[k])})
+            raise ValueError(
+                f"sample: non-finite values (NaN or inf) in {bad} (batch rows {rows}); "
+                "the policy needs finite observations"
+            )
+    return jnp.all(jnp.stack([per_input[k] for k in names]), axis=0)
 
 
 def interpolate_to_keypose(current, target, horizon: int):
@@ -365,27 +404,31 @@ def default_normalizer(cfg) -> normalize.Normalizer:
 
 
 def save_policy_spec(directory: str, cfg, normalizer: normalize.Normalizer) -> None:
-    """Writes ``model_config.json`` and ``normalizer.json`` (no pickle)."""
+    """Writes ``model_config.json`` and ``normalizer.json`` (no pickle), each atomically."""
     os.makedirs(directory, exist_ok=True)
-    with open(os.path.join(directory, "model_config.json"), "w") as f:
-        json.dump(cfg.to_dict(), f, indent=2, default=list)
-    with open(os.path.join(directory, "normalizer.json"), "w") as f:
-        json.dump(normalizer.to_dict(), f)
+    cfg_dict = json.loads(json.dumps(cfg.to_dict(), default=list))
+    errors.write_json_atomic(os.path.join(directory, "model_config.json"), cfg_dict, indent=2)
+    errors.write_json_atomic(os.path.join(directory, "normalizer.json"), normalizer.to_dict())
 
 
 def load_policy_spec(directory: str):
-    """Reads what ``save_policy_spec`` wrote; returns (cfg, normalizer)."""
+    """Reads what ``save_policy_spec`` wrote; returns (cfg, normalizer).
+
+    Raises errors.MissingRunError (a FileNotFoundError) for a missing file and
+    errors.RunDirError naming the file for one that does not parse.
+    """
     paths = [os.path.join(directory, n) for n in ("model_config.json", "normalizer.json")]
     for p in paths:
         if not os.path.exists(p):
-            raise FileNotFoundError(f"{p} not found: is {directory} a ppi-jax policy directory?")
+            raise errors.MissingRunError(
+                f"{p} not found: is {directory} a ppi-jax policy directory?"
+            )
+    cfg_dict = errors.read_json(paths[0], "the policy's model config")
+    nrm_dict = errors.read_json(paths[1], "the policy's normaliser")
     try:
-        with open(paths[0]) as f:
-            cfg_dict = json.load(f)
-        with open(paths[1]) as f:
-            nrm = normalize.Normalizer.from_dict(json.load(f))
-    except json.JSONDecodeError as e:
-        raise ValueError(f"corrupt JSON in {directory}: {e}") from e
+        nrm = normalize.Normalizer.from_dict(nrm_dict)
+    except (KeyError, TypeError, ValueError) as e:
+        raise errors.RunDirError(f"{paths[1]}: not a normaliser ({errors.one_line(e)})") from e
     base = presets.model_config(cfg_dict.get("preset", "paper"), cfg_dict.get("variant", "ppi"))
     # A config without these keys describes the compact form of the denoiser.
     base.update({k: v for k, v in presets.COMPACT_FORM.items() if k not in cfg_dict})
@@ -407,6 +450,8 @@ def load_policy(workdir: str, which: str | int = "best", ema: bool = True):
       ema: the EMA weights (what is deployed) or the raw ones.
     Returns:
       (policy, params): ``policy.sample(params, obs, key)`` is ready to call.
+    A ``which`` step that does not restore (a damaged checkpoint) gives way to the
+    newest step that does, with a warning naming it (``checkpoint.restore_params``).
     """
     from ppi_jax import checkpoint  # Orbax is needed only when reading checkpoints.
 

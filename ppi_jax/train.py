@@ -19,8 +19,12 @@ function of (seed, step) (``ppi_jax.data``), so resuming from a checkpoint
 reproduces the uninterrupted run.
 
 Outputs in ``workdir``: ``config.json``, ``model_config.json`` and
-``normalizer.json`` (the policy spec), ``metrics.jsonl`` and ``checkpoints/``
-(``ppi_jax.checkpoint``). Rerunning with the same config and workdir resumes.
+``normalizer.json`` (the policy spec), ``store.json`` (the store's identity),
+``metrics.jsonl`` and ``checkpoints/`` (``ppi_jax.checkpoint``). Rerunning with
+the same config and workdir resumes: from the newest checkpoint that restores
+(a damaged newer one is warned about and set aside), with a last log line cut
+short by a crash dropped (warned about), and only on the same store (a store
+extended or regenerated since is refused, errors.RunDirError).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -42,7 +47,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from ppi_jax import augment, checkpoint, data, labels, presets
+from ppi_jax import augment, checkpoint, data, errors, labels, presets
 from ppi_jax import policy as policy_lib
 
 TRAIN_SECTIONS = ("seed", "model", "data", "train")
@@ -114,11 +119,11 @@ def _keys(d) -> set:
 
 
 def check_keys(config, reference, prefix: str = "") -> None:
-    """Raises ValueError for any key of ``config`` missing from ``reference`` (recursively)."""
+    """Raises ConfigError for any key of ``config`` missing from ``reference`` (recursively)."""
     unknown = sorted(_keys(config) - _keys(reference))
     if unknown:
         where = prefix.rstrip(".") or "config"
-        raise ValueError(
+        raise errors.ConfigError(
             f"unknown config key(s) {[prefix + k for k in unknown]} in {where}; "
             f"valid: {sorted(_keys(reference))}"
         )
@@ -126,7 +131,7 @@ def check_keys(config, reference, prefix: str = "") -> None:
         sub, ref = config[key], reference[key]
         if isinstance(ref, ml_collections.ConfigDict | dict) and not key == "sa_levels":
             if not isinstance(sub, ml_collections.ConfigDict | dict):
-                raise ValueError(f"config.{prefix}{key} must be a section, got {sub!r}")
+                raise errors.ConfigError(f"config.{prefix}{key} must be a section, got {sub!r}")
             check_keys(sub, ref, f"{prefix}{key}.")
 
 
@@ -135,39 +140,49 @@ def _number(value, name: str, *, integer: bool = False, lo=None, hi=None, lo_ope
     ok_type = is_int if integer else (is_int or isinstance(value, float | np.floating))
     if not ok_type:
         kind = "an int" if integer else "a number"
-        raise ValueError(f"config.{name} must be {kind}, got {value!r}")
+        raise errors.ConfigError(f"config.{name} must be {kind}, got {value!r}")
     if not math.isfinite(float(value)):
-        raise ValueError(f"config.{name} must be finite, got {value!r}")
+        raise errors.ConfigError(f"config.{name} must be finite, got {value!r}")
     if lo is not None and (value <= lo if lo_open else value < lo):
-        raise ValueError(f"config.{name}={value!r} must be {'>' if lo_open else '>='} {lo}")
+        raise errors.ConfigError(f"config.{name}={value!r} must be {'>' if lo_open else '>='} {lo}")
     if hi is not None and value > hi:
-        raise ValueError(f"config.{name}={value!r} must be <= {hi}")
+        raise errors.ConfigError(f"config.{name}={value!r} must be <= {hi}")
 
 
 def validate_config(config, num_devices: int | None = None) -> None:
     """Checks the trainer's sections (``seed, model, data, train``) before any work.
 
-    Raises ValueError naming the key for unknown keys, wrong types and bad
+    Raises errors.ConfigError (a ValueError) naming the key for unknown keys, wrong types and bad
     values. Other top-level sections (task, eval, ...) belong to the caller.
     """
     for section in TRAIN_SECTIONS:
         if section not in config:
-            raise ValueError(f"config lacks the {section!r} section; has {sorted(_keys(config))}")
+            raise errors.ConfigError(
+                f"config lacks the {section!r} section; has {sorted(_keys(config))}"
+            )
     ref = default_config()
     _number(config.seed, "seed", integer=True, lo=0)
     m = config.model
     if m.get("preset") not in presets.PRESETS or m.get("variant") not in presets.VARIANTS:
-        raise ValueError(
+        raise errors.ConfigError(
             f"config.model.preset={m.get('preset')!r} / variant={m.get('variant')!r}; valid "
             f"presets {presets.PRESETS}, variants {tuple(presets.VARIANTS)}"
         )
     check_keys(m, presets.model_config(m.preset, m.variant), "model.")
     check_keys(config.data, ref.data, "data.")
     check_keys(config.train, ref.train, "train.")
-    presets.validate(m)
+    # Sizes first: the PointNet++ checks below would report a zero size as a level's.
+    for name in ("num_points", "num_query", "num_keyposes", "horizon", "feature_dim", "lang_dim"):
+        _number(m.get(name), f"model.{name}", integer=True, lo=1)
+    try:
+        presets.validate(m)
+    except ValueError as error:
+        raise errors.ConfigError(str(error)) from None
     d, t = config.data, config.train
     if not isinstance(d.path, str) or not d.path:
-        raise ValueError(f"config.data.path must name a demonstration store, got {d.path!r}")
+        raise errors.ConfigError(
+            f"config.data.path must name a demonstration store, got {d.path!r}"
+        )
     _number(d.val_fraction, "data.val_fraction", lo=0.0, hi=0.99)
     for name in ("cooldown", "pad_to"):
         _number(d[name], f"data.{name}", integer=True, lo=0)
@@ -176,27 +191,31 @@ def validate_config(config, num_devices: int | None = None) -> None:
     _number(d.prefetch, "data.prefetch", integer=True, lo=1)
     data.input_crop(d)  # raises for a malformed box
     if d.keyframe_padding not in labels.PADDINGS:
-        raise ValueError(f"data.keyframe_padding={d.keyframe_padding!r}; valid: {labels.PADDINGS}")
+        raise errors.ConfigError(
+            f"data.keyframe_padding={d.keyframe_padding!r}; valid: {labels.PADDINGS}"
+        )
     if d.normalizer not in data.NORMALIZER_MODES:
-        raise ValueError(f"config.data.normalizer={d.normalizer!r}; valid {data.NORMALIZER_MODES}")
+        raise errors.ConfigError(
+            f"config.data.normalizer={d.normalizer!r}; valid {data.NORMALIZER_MODES}"
+        )
     for name in ("batch_size", "num_steps", "log_every", "checkpoint_every"):
         _number(t[name], f"train.{name}", integer=True, lo=1)
     for name in ("warmup_steps", "val_batches", "eval_every"):
         _number(t[name], f"train.{name}", integer=True, lo=0)
     if t.eval_every % t.checkpoint_every:
-        raise ValueError(
+        raise errors.ConfigError(
             f"config.train.eval_every={t.eval_every} must be a multiple of "
             f"checkpoint_every={t.checkpoint_every} (success is stored with the checkpoint)"
         )
     if t.warmup_steps >= t.num_steps:
-        raise ValueError(
+        raise errors.ConfigError(
             f"config.train.warmup_steps={t.warmup_steps} must be < num_steps={t.num_steps}"
         )
     _number(t.learning_rate, "train.learning_rate", lo=0.0, lo_open=True)
     for name in ("b1", "b2", "ema_max"):
         _number(t[name], f"train.{name}", lo=0.0, hi=1.0)
         if t[name] >= 1.0:
-            raise ValueError(f"config.train.{name}={t[name]} must be < 1")
+            raise errors.ConfigError(f"config.train.{name}={t[name]} must be < 1")
     _number(t.eps, "train.eps", lo=0.0, lo_open=True)
     _number(t.weight_decay, "train.weight_decay", lo=0.0)
     _number(t.end_lr_fraction, "train.end_lr_fraction", lo=0.0, hi=1.0)
@@ -204,9 +223,9 @@ def validate_config(config, num_devices: int | None = None) -> None:
     _number(t.proprio_noise, "train.proprio_noise", lo=0.0)
     for name in ("progress", "async_checkpoint"):
         if not isinstance(t[name], bool):
-            raise ValueError(f"config.train.{name} must be a bool, got {t[name]!r}")
+            raise errors.ConfigError(f"config.train.{name} must be a bool, got {t[name]!r}")
     if num_devices is not None and t.batch_size % num_devices:
-        raise ValueError(
+        raise errors.ConfigError(
             f"config.train.batch_size={t.batch_size} must be divisible by the "
             f"{num_devices} local devices"
         )
@@ -319,30 +338,91 @@ def write_config(workdir: str, config) -> None:
     path = os.path.join(workdir, "config.json")
     new = json.loads(config.to_json(sort_keys=True))
     if os.path.exists(path) and os.path.isdir(checkpoint.checkpoint_dir(workdir)):
-        with open(path) as f:
-            old = ml_collections.ConfigDict(json.load(f))
+        old = ml_collections.ConfigDict(errors.read_json(path, "the run's config"))
         changed = _diff_keys(_config_for_resume(old), _config_for_resume(config))
         if changed:
-            raise ValueError(
+            raise errors.ConfigError(
                 f"{workdir} holds a run with a different config (changed: {changed}); "
                 "use a new --workdir, or the same config to resume"
             )
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(new, f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
+    errors.write_json_atomic(path, new, indent=2, sort_keys=True)
+
+
+STORE_RECORD = "store.json"
+
+
+def _has_checkpoints(workdir: str) -> bool:
+    directory = checkpoint.checkpoint_dir(workdir)
+    return os.path.isdir(directory) and any(name.isdigit() for name in os.listdir(directory))
+
+
+def record_store(workdir: str, path: str, identity: dict) -> None:
+    """Writes ``workdir/store.json`` (``data.store_identity`` of the training store); a
+    run that resumes from a checkpoint refuses a store whose identity changed."""
+    file = os.path.join(workdir, STORE_RECORD)
+    if _has_checkpoints(workdir) and os.path.exists(file):
+        old = errors.read_json(file, "the record of the run's store")
+        changed = []
+        order = ["task", "num_episodes", "num_frames", "arrays", "episode_ends_sha256"]
+        for key in order + sorted((set(old) | set(identity)) - set(order)):
+            if key == "path" or old.get(key) == identity.get(key):
+                continue
+            if key in ("task", "num_episodes", "num_frames"):
+                changed.append(f"{key} {old.get(key)!r} -> {identity.get(key)!r}")
+            else:
+                changed.append(key.removesuffix("_sha256"))
+        if changed:
+            raise errors.RunDirError(
+                f"{path} is not the store {workdir} was trained on (changed: "
+                f"{', '.join(changed)}; recorded in {file}): resuming would go on with other "
+                "data. Start a new run with a new --workdir, or regenerate the store as it was"
+            )
+        return
+    record = {"path": os.path.abspath(path), **identity}
+    errors.write_json_atomic(file, record, indent=2, sort_keys=True)
+
+
+def _read_jsonl(path: str) -> list[tuple[str, dict]]:
+    """(line, record) pairs of a JSON-lines log.
+
+    A last line cut short (a crash or a full disk in mid-write) is dropped with a
+    warning; an unreadable line before it raises RunDirError naming file and line.
+    """
+    with open(path, "rb") as f:
+        lines = [(n, ln) for n, ln in enumerate(f.read().decode("utf-8", "replace").split("\n"), 1)
+                 if ln.strip()]  # fmt: skip
+    out = []
+    for i, (number, line) in enumerate(lines):
+        try:
+            record = json.loads(line)
+            if not isinstance(record, dict):
+                raise ValueError(f"a JSON {type(record).__name__}, not a record")
+        except ValueError as error:
+            if i == len(lines) - 1:
+                warnings.warn(
+                    f"{path}: dropping its last line ({number}), cut short by an interrupted "
+                    f"write ({errors.one_line(error)})",
+                    stacklevel=3,
+                )
+                break
+            raise errors.RunDirError(
+                f"{path}: line {number} is not a JSON record ({errors.one_line(error)}); "
+                "delete that line (or the file) to go on"
+            ) from error
+        out.append((line + "\n", record))
+    return out
 
 
 def _truncate_metrics(path: str, last_step: int) -> None:
-    """Drops lines logged after ``last_step`` (by a run that then crashed)."""
+    """Drops lines logged after ``last_step`` (by a run that then crashed) and a last line
+    cut short; the file is rewritten atomically."""
     if not os.path.exists(path):
         return
-    with open(path) as f:
-        lines = [ln for ln in f if ln.strip()]
-    kept = [ln for ln in lines if json.loads(ln).get("step", 0) <= last_step]
-    with open(path + ".tmp", "w") as f:
+    kept = [line for line, record in _read_jsonl(path) if record.get("step", 0) <= last_step]
+    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".metrics.jsonl.tmp{os.getpid()}")
+    with open(tmp, "w") as f:
         f.writelines(kept)
-    os.replace(path + ".tmp", path)
+    os.replace(tmp, path)
 
 
 def _append_jsonl(path: str, record: dict) -> None:
@@ -481,6 +561,9 @@ def train_and_evaluate(
     t = config.train
     ds = data.load_dataset(config.data.path, config.model, config.data, int(config.seed))
     os.makedirs(workdir, exist_ok=True)
+    # The store first: with train_epochs the step budget follows the store, and a changed
+    # store would otherwise read as a changed train.num_steps.
+    record_store(workdir, config.data.path, ds.identity)
     write_config(workdir, config)
     policy_lib.save_policy_spec(workdir, config.model, ds.normalizer)
     fns = compiled_functions(config, ds.normalizer, mesh)
@@ -496,11 +579,17 @@ def train_and_evaluate(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated),
             jax.eval_shape(fns.init, example_obs),
         )
-        restored, _ = checkpoint.restore_training(
+        restored, _, unreadable = checkpoint.restore_newest_training(
             manager,
             {"params": abstract.params, "opt_state": abstract.opt_state,
              "ema_params": abstract.ema_params},
         )  # fmt: skip
+        if unreadable:
+            # The run goes on from the newest good step and saves its later steps anew;
+            # the damaged ones are kept aside (checkpoint.set_aside) for inspection.
+            manager.close()
+            checkpoint.set_aside(workdir, unreadable)
+            manager = checkpoint.make_manager(workdir, async_save=t.async_checkpoint)
         state = TrainState(
             step=jax.device_put(jnp.int32(restored["step"]), replicated),
             params=restored["params"],
@@ -545,9 +634,10 @@ def train_and_evaluate(
                 means = {k: v / count for k, v in _to_host(acc).items()}
                 bad = sorted(k for k, v in means.items() if not math.isfinite(v))
                 if bad:
-                    raise FloatingPointError(
+                    raise errors.DivergedError(
                         f"non-finite training metrics {bad} between steps {interval_first} "
-                        f"and {step}: {means}"
+                        f"and {step}: {means}; the run diverged (lower "
+                        "config.train.learning_rate, or check the data)"
                     )
                 elapsed = time.perf_counter() - interval_start
                 waited = batches.wait_s - interval_wait
@@ -629,12 +719,9 @@ def _last_record(path: str, split: str) -> dict | None:
     if not os.path.exists(path):
         return None
     last = None
-    with open(path) as f:
-        for line in f:
-            if line.strip():
-                rec = json.loads(line)
-                if rec.get("split") == split:
-                    last = rec
+    for _, rec in _read_jsonl(path):
+        if rec.get("split") == split:
+            last = rec
     return last
 
 
@@ -644,6 +731,8 @@ def _last_val_loss(path: str) -> float | None:
 
 
 def read_metrics(workdir: str) -> list[dict]:
-    """The records of ``workdir/metrics.jsonl`` in order."""
-    with open(os.path.join(workdir, "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f if line.strip()]
+    """The records of ``workdir/metrics.jsonl`` in order (a last line cut short is dropped)."""
+    path = os.path.join(workdir, "metrics.jsonl")
+    if not os.path.exists(path):
+        raise errors.MissingRunError(f"{path}: no such file (is {workdir} a training run?)")
+    return [record for _, record in _read_jsonl(path)]

@@ -49,7 +49,7 @@ def test_failed_cells_appear_as_failed_not_hidden():
 
 
 def test_the_mean_row_over_all_seven_tasks():
-    rates = dict(zip(dict(paper_results.TASKS), (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3)))
+    rates = dict(zip(dict(paper_results.TASKS), (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3), strict=True))
     text = results_table.render([_record(t, rate=r) for t, r in rates.items()])
     mean = next(ln for ln in text.splitlines() if ln.startswith("| mean"))
     assert mean == "| mean | 60.0 | 80.8 |"

@@ -23,8 +23,12 @@ def test_grid_is_task_major_and_all_expands():
     # All cells of a task are adjacent: its demonstrations are made once, then reused.
     tasks = [c.task for c in cells]
     assert tasks == sorted(tasks, key=tasks.index)
-    assert [c[1:] for c in cells[:4]] == [("ppi", "cpu", 0), ("ppi", "cpu", 1),
-                                          ("keyframe", "cpu", 0), ("keyframe", "cpu", 1)]
+    assert [c[1:] for c in cells[:4]] == [
+        ("ppi", "cpu", 0),
+        ("ppi", "cpu", 1),
+        ("keyframe", "cpu", 0),
+        ("keyframe", "cpu", 1),
+    ]
     assert sweep.result_path("results", cells[0]).endswith(
         os.path.join("cpu", cells[0].task, "ppi", "seed0.json")
     )

@@ -40,8 +40,9 @@ def test_brightness_scales_each_sample_by_one_factor_in_range():
     out = augment.jitter_colors(batch, jax.random.PRNGKey(1), brightness=(0.3, 0.6))
     ratio = np.asarray(out["features"] / batch["features"])  # no clipping: factors < 1
     per_sample = ratio.reshape(4, -1)
-    np.testing.assert_allclose(per_sample, np.broadcast_to(per_sample[:, :1], per_sample.shape),
-                               rtol=1e-5)  # one factor per sample
+    np.testing.assert_allclose(
+        per_sample, np.broadcast_to(per_sample[:, :1], per_sample.shape), rtol=1e-5
+    )  # one factor per sample
     assert np.all((per_sample[:, 0] >= 0.3) & (per_sample[:, 0] <= 0.6))
     assert len(np.unique(np.round(per_sample[:, 0], 5))) == 4  # drawn per sample
     assert out["points"] is batch["points"]
