@@ -223,6 +223,7 @@ def test_command_line_entry_point(env, tmp_path, monkeypatch, capsys):
         return env
 
     monkeypatch.setattr(registry, "load", fake_load)
+    monkeypatch.setattr(registry, "ALL_TASKS", (*registry.ALL_TASKS, "toy_reach"))
     path = str(tmp_path / "cli.zarr")
     argv = ["--task", "toy_reach", "--episodes", "3", "--out", path, "--batch", str(BATCH)]
     argv += ["--settle_steps", str(SETTLE), "--no_progress"]
