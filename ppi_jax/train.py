@@ -106,6 +106,13 @@ def default_config() -> ml_collections.ConfigDict:
             # Std (world units) of Gaussian noise on the observed hand positions of each
             # training batch (ppi_jax.augment.perturb_proprio); 0: none. Not in validation.
             proprio_noise=0.0,
+            # Colour jitter of each training sample (ppi_jax.augment.jitter_colors): a
+            # brightness factor in [color_brightness_min, 1], a hue rotation of up to
+            # color_max_hue rad, per-point noise of std color_point_std; the defaults
+            # change nothing. Not in validation.
+            color_brightness_min=1.0,
+            color_max_hue=0.0,
+            color_point_std=0.0,
             progress=True,  # tqdm bar
             async_checkpoint=True,
         )
@@ -221,6 +228,9 @@ def validate_config(config, num_devices: int | None = None) -> None:
     _number(t.end_lr_fraction, "train.end_lr_fraction", lo=0.0, hi=1.0)
     _number(t.ema_power, "train.ema_power", lo=0.0, lo_open=True)
     _number(t.proprio_noise, "train.proprio_noise", lo=0.0)
+    _number(t.color_brightness_min, "train.color_brightness_min", lo=1e-3, hi=1.0)
+    _number(t.color_max_hue, "train.color_max_hue", lo=0.0)
+    _number(t.color_point_std, "train.color_point_std", lo=0.0)
     for name in ("progress", "async_checkpoint"):
         if not isinstance(t[name], bool):
             raise errors.ConfigError(f"config.train.{name} must be a bool, got {t[name]!r}")
@@ -277,16 +287,21 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
 
     ``loss_fn(params, batch, key) -> (loss, metrics)`` (``Policy.loss``). With
     ``t.proprio_noise > 0`` the batch's proprio positions are perturbed first
-    (``augment.perturb_proprio``).
+    (``augment.perturb_proprio``), and with the ``t.color_*`` settings its colours
+    jittered (``augment.jitter_colors``).
     """
     schedule = learning_rate_schedule(t)
     power, max_decay = float(t.ema_power), float(t.ema_max)
     proprio_noise = float(t.proprio_noise)
+    jitter = dict(brightness=(float(t.color_brightness_min), 1.0),
+                  max_hue=float(t.color_max_hue), point_std=float(t.color_point_std))  # fmt: skip
 
     def step(state: TrainState, batch: dict):
         key = jax.random.fold_in(train_key, state.step)
         aug_key = jax.random.fold_in(key, AUGMENT_KEY_SALT)
         batch = augment.perturb_proprio(batch, aug_key, proprio_noise)
+        # A key of its own, so that the proprio noise draws what it drew without jitter.
+        batch = augment.jitter_colors(batch, jax.random.fold_in(aug_key, 1), **jitter)
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (_, metrics), grads = grad_fn(state.params, batch, key)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)

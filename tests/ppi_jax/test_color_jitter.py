@@ -65,3 +65,23 @@ def test_hue_jitter_keeps_brightness_and_stays_in_range():
 def test_bad_settings_are_refused(kw):
     with pytest.raises(ValueError):
         augment.jitter_colors(_batch(), jax.random.PRNGKey(0), **kw)
+
+
+@pytest.mark.parametrize("key, value", [("color_brightness_min", 0.0),
+                                        ("color_brightness_min", 1.5),
+                                        ("color_max_hue", -1.0), ("color_point_std", -0.1)])  # fmt: skip
+def test_trainer_refuses_bad_jitter_settings(key, value):
+    from ppi_jax import errors, train
+
+    config = train.default_config()
+    config.data.path = "demos.zarr"  # validation only: never opened
+    config.train[key] = value
+    with pytest.raises(errors.ConfigError, match=f"train.{key}"):
+        train.validate_config(config)
+
+
+def test_trainer_defaults_jitter_nothing():
+    from ppi_jax import train
+
+    t = train.default_config().train
+    assert (t.color_brightness_min, t.color_max_hue, t.color_point_std) == (1.0, 0.0, 0.0)
