@@ -67,9 +67,11 @@ def test_bad_settings_are_refused(kw):
         augment.jitter_colors(_batch(), jax.random.PRNGKey(0), **kw)
 
 
-@pytest.mark.parametrize("key, value", [("color_brightness_min", 0.0),
-                                        ("color_brightness_min", 1.5),
-                                        ("color_max_hue", -1.0), ("color_point_std", -0.1)])  # fmt: skip
+BAD_JITTER = [("color_brightness_min", 0.0), ("color_brightness_min", 1.5),
+              ("color_max_hue", -1.0), ("color_point_std", -0.1)]  # fmt: skip
+
+
+@pytest.mark.parametrize("key, value", BAD_JITTER)
 def test_trainer_refuses_bad_jitter_settings(key, value):
     from ppi_jax import errors, train
 
