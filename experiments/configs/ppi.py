@@ -57,8 +57,9 @@ AUTHORS_REPLAN = dict(push_box=10, lift_ball=5, lift_tray=10, put_item_in_drawer
 # the points of the tracked object among the 256 a cpu-preset policy draws at reset
 # (16 resets, envs' 2048-point clouds): lift_ball's ball ~2 % of them without the crop,
 # ~8 % with it; handover's cube 0.9 points without (0.4 %), ~7.5 with (2.9 %); the
-# drawer task's cube 1.0 without, 2.6 with. Not push_box, whose target plate lies flat on
-# the table.
+# drawer task's cube 1.0 without, 2.6 with (handover's success with and without the crop:
+# 2.5 % and 5.0 % of 200, so its failure lies elsewhere). Not push_box, whose target plate
+# lies flat on the table.
 ABOVE_TABLE_TASKS = ("lift_ball", "handover_item_easy", "put_item_in_drawer")
 
 
