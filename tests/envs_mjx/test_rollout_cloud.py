@@ -37,7 +37,10 @@ def cloud_reading_expert(env) -> Policy:
     return Policy(init, act)
 
 
-@pytest.mark.parametrize("task", ["lift_ball", "handover_item_easy"])
+# handover's case adds ~2 min of compile to CI: it runs with `pytest -m slow`.
+@pytest.mark.parametrize(
+    "task", ["lift_ball", pytest.param("handover_item_easy", marks=pytest.mark.slow)]
+)
 def test_replan_rendering_matches_every_step_rendering(task):
     env = registry.load(task)
     policy = cloud_reading_expert(env)
