@@ -37,6 +37,8 @@ import time
 import traceback
 from typing import NamedTuple
 
+from ppi_jax import errors
+
 RESULTS_DIR = "results"
 RUNS_DIR = os.path.join("runs", "sweep")
 DEFAULT_EPISODES = 200
@@ -255,16 +257,6 @@ def failed_record(cell: Cell, config, error: BaseException, wall_s: dict) -> dic
     }
 
 
-def write_json_atomic(path: str, record: dict) -> None:
-    """Writes ``record`` to ``path`` through a temporary file and a rename."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(record, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def train_wall_s(workdir: str) -> float:
     """Training wall time of a run over all its processes, from ``metrics.jsonl``.
 
@@ -346,7 +338,7 @@ def run_cell(cell: Cell, *, episodes: int, results_dir: str, runs_dir: str,
     except Exception as error:  # noqa: BLE001 -- a failed cell is a result, kept in its file
         wall.setdefault("total", time.perf_counter() - start)
         record = failed_record(cell, config, error, wall)
-    write_json_atomic(result_path(results_dir, cell), record)
+    errors.write_json_atomic(result_path(results_dir, cell), record, indent=2)
     return record
 
 

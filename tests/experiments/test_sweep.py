@@ -6,6 +6,7 @@ import os
 import pytest
 
 from experiments import sweep
+from ppi_jax import errors
 
 
 def _args(**kw):
@@ -61,7 +62,7 @@ def test_scene_groups_expand_without_the_default():
 
 
 def _write(root, cell, status, success=0.5, wall=100.0):
-    sweep.write_json_atomic(
+    errors.write_json_atomic(
         sweep.result_path(root, cell),
         {**cell._asdict(), "status": status, "success_rate": success,
          "wall_s": {"demos": 0.0, "train": wall, "eval": 0.0}},
