@@ -30,7 +30,7 @@ from experiments.sweep import RESULTS_DIR, iter_records
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 README = "README.md"
 CHART = os.path.join("docs", "images", "results.png")
-PRESET_ORDER = ("cpu", "simple", "paper", "paper_long")
+PRESET_ORDER = ("cpu", "cpu_long", "simple", "paper", "paper_long")
 VARIANT_ORDER = ("ppi", "continuous_on_pointflow", "continuous_on_keypose", "keyframe",
                  "continuous")  # fmt: skip
 # Two-sided 95 % quantiles of Student's t for 1..10 degrees of freedom.

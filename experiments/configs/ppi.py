@@ -1,8 +1,9 @@
 """PPI training configs: ``get_config("TASK,PRESET,VARIANT")``.
 
 The argument is a comma-separated list of a task (``envs_mjx.ALL_TASKS``), a
-model preset (``cpu``, ``simple``, ``paper``, or ``paper_long``: the ``paper``
-model with the authors' training budget) and an ablation variant (``ppi``,
+model preset (``cpu``, ``simple``, ``paper``, or a training preset: ``paper_long``, the
+``paper`` model with the authors' training budget; ``cpu_long``, the ``cpu`` recipe
+trained 16,000 steps instead of 2,400) and an ablation variant (``ppi``,
 ``continuous``, ``keyframe``, ``continuous_on_keypose``,
 ``continuous_on_pointflow``), in any order; missing parts default to
 ``lift_ball``, ``paper`` and ``ppi``. No argument at all is the CPU demo
@@ -42,7 +43,10 @@ from ppi_jax import presets, train
 DEFAULT_ARG = "lift_ball,cpu"
 DEFAULT_TASK, DEFAULT_PRESET, DEFAULT_VARIANT = "lift_ball", "paper", "ppi"
 # Training presets beyond the model presets: name -> the model preset it trains.
-TRAINING_PRESETS = {"paper_long": "paper"}
+TRAINING_PRESETS = {"paper_long": "paper", "cpu_long": "cpu"}
+# Training steps of cpu_long: 6.7x the cpu recipe's 2,400, for the tasks that 2,400 leave
+# undertrained (handover: 4.7 % after 2,400 steps, 20.3 % after 8,000, 64 episodes each).
+CPU_LONG_STEPS = 16_000
 
 # The authors' per-task settings (their scripts/training and scripts/inference):
 # training epochs, batch size, and env steps executed per predicted chunk (query_freq).
@@ -129,7 +133,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = train.default_config()
     c.task = task
     model_preset = TRAINING_PRESETS.get(preset, preset)
-    c.model = cpu_model(variant) if preset == "cpu" else presets.model_config(model_preset, variant)
+    c.model = cpu_model(variant) if model_preset == "cpu" else presets.model_config(model_preset, variant)
     c.model.feature_dim = 3  # colours
     num_points = int(c.model.num_points)
     c.data.path = f"data/{task}.zarr" if num_points <= 2048 else f"data/{task}_{num_points}.zarr"
@@ -169,7 +173,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # split once the store exists (rounded up); 0 keeps train.num_steps.
     c.train_epochs = 0
     c.run_name = f"{task}_{preset}_{variant}"
-    if preset == "cpu":
+    if model_preset == "cpu":
         c.demos.num_episodes = 64
         c.train.update(
             batch_size=32,
@@ -199,6 +203,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.train.update(num_steps=30_000, checkpoint_every=2_000, eval_every=2_000)
         # The authors' replanning interval of the task (their inference scripts).
         c.eval.replan_every = AUTHORS_REPLAN.get(task, 10)
+    if preset == "cpu_long":
+        # Same recipe (cosine schedule over the longer run), checkpoints every 2,000 steps.
+        c.train.update(num_steps=CPU_LONG_STEPS, checkpoint_every=2_000)
     if preset == "paper_long":
         # The authors' budget: 500 or 1000 epochs at their batch size (about 125k-310k
         # steps of their data); checkpoints and closed-loop checks every 10k steps.
