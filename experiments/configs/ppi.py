@@ -133,7 +133,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = train.default_config()
     c.task = task
     model_preset = TRAINING_PRESETS.get(preset, preset)
-    c.model = cpu_model(variant) if model_preset == "cpu" else presets.model_config(model_preset, variant)
+    if model_preset == "cpu":
+        c.model = cpu_model(variant)
+    else:
+        c.model = presets.model_config(model_preset, variant)
     c.model.feature_dim = 3  # colours
     num_points = int(c.model.num_points)
     c.data.path = f"data/{task}.zarr" if num_points <= 2048 else f"data/{task}_{num_points}.zarr"

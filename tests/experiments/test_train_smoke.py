@@ -166,6 +166,18 @@ def test_paper_long_trains_the_authors_epochs_of_the_training_split(tmp_path):
         train_main.validate(c)
 
 
+def test_cpu_long_is_the_cpu_recipe_with_only_its_training_length_changed():
+    short, long = (
+        ppi.get_config("handover_item_easy,cpu"),
+        ppi.get_config("handover_item_easy,cpu_long"),
+    )
+    assert long.train.num_steps == ppi.CPU_LONG_STEPS > short.train.num_steps == 2400
+    a, b = short.to_dict(), long.to_dict()
+    for d in (a, b):
+        d["train"].pop("num_steps"), d["train"].pop("checkpoint_every"), d.pop("run_name")
+    assert a == b  # same model, data, demos and evaluation
+
+
 @pytest.mark.parametrize(
     "flag, message",
     [
