@@ -7,6 +7,9 @@
 # "--variants ppi --seeds 0 --episodes 200"); SWEEP_TIMEOUT (default 560 s) bounds each.
 # A results file lands as $OUT/<preset>__<task>__<variant>__seed<k>.json (the device returns
 # files at most two folders down); copy it to results/<preset>/<task>/<variant>/seed<k>.json.
+# The logs of all tasks go into one file, $OUT/sweep.log (the device returns 8 files at most).
+# SWEEP_DIR (default /tmp/ppi_sweep) holds the runs and results: a second call on the same
+# warm machine resumes the cells that a first call's timeout cut.
 set -u
 preset=${1:?preset}; shift
 [ $# -ge 1 ] || { echo "name at least one task" >&2; exit 2; }
@@ -15,18 +18,21 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9/$#, 2))")
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.txt
 echo "commit: ${PPI_JAX_COMMIT:-unknown}"
+dir=${SWEEP_DIR:-/tmp/ppi_sweep}
+mkdir -p "$dir/logs"
 pids=()
 for task in "$@"; do
   timeout "${SWEEP_TIMEOUT:-560}" python3 -m experiments.sweep --tasks "$task" --preset "$preset" \
-    ${SWEEP_ARGS:---variants ppi --seeds 0 --episodes 200} --results /tmp/results \
-    --runs /tmp/runs 2>&1 | grep --line-buffered -v "Failed to import" \
-    | tr "\r" "\n" > "$OUT/sweep_$task.log" &
+    ${SWEEP_ARGS:---variants ppi --seeds 0 --episodes 200} --results "$dir/results" \
+    --runs "$dir/runs" 2>&1 | grep --line-buffered -v "Failed to import" \
+    | tr "\r" "\n" > "$dir/logs/$task.log" &
   pids+=($!)
 done
 wait "${pids[@]}"
-for f in $(cd /tmp/results 2>/dev/null && find . -name '*.json'); do
+for task in "$@"; do echo "=== $task"; cat "$dir/logs/$task.log"; done > "$OUT/sweep.log"
+for f in $(cd "$dir/results" 2>/dev/null && find . -name '*.json'); do
   name=$(echo "${f#./}" | sed 's#/#__#g')
-  cp "/tmp/results/$f" "$OUT/$name"
+  cp "$dir/results/$f" "$OUT/$name"
 done
-tail -n 4 $OUT/sweep_*.log
+for task in "$@"; do echo "=== $task"; grep -v "it/s\|s/it" "$dir/logs/$task.log" | tail -n 6; done
 ls $OUT
