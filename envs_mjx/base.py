@@ -88,6 +88,11 @@ class TaskDef(NamedTuple):
         does not name start at their reference position (qpos0).
       size_keys: config keys holding the size of the tracked object (floats or float
         tuples), scaled by the ``unseen_size`` variant (`envs_mjx.variants`).
+      milestone_names: the task's milestones, in the order a successful episode reaches them
+        (e.g. handover: the giver grasps, the cube is lifted, the receiver grasps).
+      milestones: optional (config, scene_info, data, info, touch) -> (S,) bool, S =
+        len(milestone_names): which milestones hold in ``data``; reported as
+        ``metrics["milestones"]`` so an evaluation can tell how far a failing policy gets.
     """
 
     name: str
@@ -101,6 +106,8 @@ class TaskDef(NamedTuple):
     mocap: Callable | None = None
     joint_qpos: Callable | None = None
     size_keys: tuple[str, ...] = ()
+    milestone_names: tuple[str, ...] = ()
+    milestones: Callable | None = None
 
 
 def common_config() -> ml_collections.ConfigDict:
@@ -171,6 +178,7 @@ class Env:
     observe: Callable[[mjx.Data, jax.Array], dict] | None = None
     step_without_cloud: Callable[[State, jax.Array], State] | None = None
     with_cloud: Callable[[State], State] | None = None
+    milestone_names: tuple[str, ...] = ()  # the names of metrics["milestones"] (TaskDef.milestones)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -540,13 +548,18 @@ def with_cloud(ctx: EnvContext, state: State) -> State:
 
 
 def evaluate(ctx: EnvContext, data: mjx.Data, info: dict) -> tuple[dict, jax.Array]:
-    """Success of the task in ``data`` and the metrics (``success``, ``table_contacts``)."""
+    """Success of the task in ``data`` and the metrics (``success``, ``table_contacts``, and
+    ``milestones`` (S,) float32 for a task with milestones, `TaskDef.milestones`)."""
     touch = contact_summary(ctx.si, ctx.roles, data)
     success = ctx.task.success(ctx.config, ctx.si, data, info, touch)
     metrics = {
         "success": success.astype(jnp.float32),
         "table_contacts": touch["table_contacts"],
     }
+    if ctx.task.milestones is not None:
+        milestones = ctx.task.milestones(ctx.config, ctx.si, data, info, touch)
+        shape = (len(ctx.task.milestone_names),)
+        metrics["milestones"] = jnp.asarray(milestones, jnp.float32).reshape(shape)
     return metrics, success
 
 
@@ -795,6 +808,7 @@ def make_env(task: TaskDef, config: ml_collections.ConfigDict) -> Env:
         max_episode_steps=int(config.max_episode_steps),
         substeps=ctx.substeps,
         cameras=ctx.cameras,
+        milestone_names=tuple(task.milestone_names),
         reset=functools.partial(reset, ctx),
         step=functools.partial(step, ctx),
         expert_plan=functools.partial(expert_plan, ctx),

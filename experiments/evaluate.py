@@ -74,7 +74,7 @@ from experiments.overrides import parse_override
 from ppi_jax import evaluation
 
 DEFAULT_VARIANT = "default"
-DEFAULT_BATCH_SIZE = 32  # the CPU batch of experiments.bench_eval (CPU rollouts stay <= 64)
+DEFAULT_BATCH_SIZE = 32  # the CPU batch of experiments.bench.eval (CPU rollouts stay <= 64)
 DEFAULT_REPLAN_EVERY = 10
 DEFAULT_SETTLE_STEPS = 10
 DEFAULT_VIDEO_SIZE = (video.DEFAULT_WIDTH, video.DEFAULT_HEIGHT)
@@ -274,11 +274,14 @@ def score_episodes(
     tracked_object: int,
     settle_steps: int = DEFAULT_SETTLE_STEPS,
     rule: evaluation.KeyframeRule = evaluation.DEFAULT_RULE,
+    milestone_names: tuple[str, ...] = (),
 ) -> dict[str, np.ndarray]:
     """Per-episode results of one rollout batch (host arrays, leading axis E).
 
     ``result``: ``rollout_episodes(..., step_log=envs_mjx.metrics.ground_truth_step,
-    carry_log=True)`` fetched to the host.
+    carry_log=True)`` fetched to the host. ``milestone_names``: the env's
+    (``env.milestone_names``); each gives ``milestone_<name>`` (E,) bool, whether the
+    episode reached it at any step (``result["metrics"]["milestones_max"]``).
     """
     steps = np.asarray(result["steps_to_success"], np.int64)
     log = result["step_log"]
@@ -288,6 +291,14 @@ def score_episodes(
         "steps_to_success": steps,
         **env_metrics.table_contact_counts(log["table_contacts"]),
     }
+    if milestone_names:
+        reached = np.asarray(result["metrics"]["milestones_max"]).reshape(steps.shape[0], -1)
+        if reached.shape[1] != len(milestone_names):
+            raise ValueError(
+                f"{reached.shape[1]} milestones in the rollout, names {milestone_names}"
+            )
+        for i, name in enumerate(milestone_names):
+            episodes[f"{evaluation.MILESTONE_PREFIX}{name}"] = reached[:, i] > 0.5
     preds = interface_predictions(result["carry_log"]["carry"])
     carry = result["carry_log"]["carry"]
     if isinstance(carry, dict) and "inputs_finite" in carry:
@@ -388,6 +399,7 @@ def evaluate_policy(
         part = score_episodes(
             result, max_steps=max_steps, tracked_object=int(env.tracked_object),
             settle_steps=settle_steps, rule=rule,
+            milestone_names=tuple(getattr(env, "milestone_names", ())),
         )  # fmt: skip
         parts.append(part)
         successes += int(part["success"].sum())
@@ -486,6 +498,11 @@ def format_table(reports: list[dict]) -> str:
     widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) for row in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
+    for r in reports:
+        rates = r["summary"].get("milestone_rates")
+        if rates:
+            reached = ", ".join(f"{name} {100 * rate:.1f} %" for name, rate in rates.items())
+            lines.append(f"{r['task']} {r['variant']} milestones reached: {reached}")
     return "\n".join(lines)
 
 

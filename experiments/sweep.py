@@ -206,6 +206,7 @@ def eval_fields(summary: dict) -> dict:
             summary.get("keypose_rot_error_median"), 180 / math.pi
         ),
         "table_contacts_per_episode": summary.get("table_contacts_per_episode"),
+        "milestones": summary.get("milestone_rates"),
     }
 
 

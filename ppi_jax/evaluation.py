@@ -293,6 +293,10 @@ def _finite_stat(x: np.ndarray, stat) -> float | None:
     return float(stat(x)) if x.size else None
 
 
+# Per-episode key of a task milestone (``milestone_<name>``, bool: reached at some step).
+MILESTONE_PREFIX = "milestone_"
+
+
 def summarize_episodes(episodes: dict[str, np.ndarray]) -> dict[str, Any]:
     """Summary of per-episode results (JSON-ready: floats, ints, None).
 
@@ -307,7 +311,9 @@ def summarize_episodes(episodes: dict[str, np.ndarray]) -> dict[str, Any]:
       the episodes that have one (None if none) and its median as ``<name>_median``
       (an episode that knocks the object off the table scores errors of metres, and the
       mean follows such episodes; the median does not), ``table_contacts_per_episode``,
-      ``table_contact_steps_per_episode`` and ``episodes_with_table_contact`` (fraction).
+      ``table_contact_steps_per_episode`` and ``episodes_with_table_contact`` (fraction),
+      and ``milestone_rates`` {name: fraction of episodes} from the (E,) bool arrays
+      ``milestone_<name>`` of a task with milestones.
     """
     success = np.asarray(episodes["success"], bool)
     n, k = int(success.size), int(success.sum())
@@ -333,4 +339,10 @@ def summarize_episodes(episodes: dict[str, np.ndarray]) -> dict[str, Any]:
             np.mean(episodes["table_contact_steps"]) if n else 0.0
         )
         out["episodes_with_table_contact"] = float(np.mean(contacts > 0)) if n else 0.0
+    milestones = [name for name in episodes if name.startswith(MILESTONE_PREFIX)]
+    if milestones:
+        out["milestone_rates"] = {
+            name[len(MILESTONE_PREFIX) :]: float(np.mean(episodes[name])) if n else 0.0
+            for name in milestones
+        }
     return out

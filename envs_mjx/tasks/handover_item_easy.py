@@ -96,6 +96,18 @@ def success(config, si, data, info, touch) -> jax.Array:
     return holds(touch, info, RECEIVER) & giver_free & lifted
 
 
+MILESTONE_NAMES = ("giver_grasps", "lifted", "receiver_grasps")
+
+
+def milestones(config, si, data, info, touch) -> jax.Array:
+    """(3,) bool milestones (MILESTONE_NAMES): the giver holds the cube; the cube's lowest point
+    is ``lift_height`` above the table; the receiver holds it (the success adds: alone)."""
+    del si, data
+    bottom = info["object_pose"][0, 2] - config.cube_half
+    lifted = bottom - scene.TABLE_TOP_Z >= config.lift_height
+    return jnp.stack([holds(touch, info, GIVER), lifted, holds(touch, info, RECEIVER)])
+
+
 def wrap_quarter(angle: jax.Array) -> jax.Array:
     """Angle folded into [-pi/4, pi/4) (a cube looks the same every quarter turn)."""
     return jnp.mod(angle + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4
@@ -179,4 +191,6 @@ TASK = base.TaskDef(
     expert=expert,
     tracked_object=0,
     size_keys=("cube_half",),
+    milestone_names=MILESTONE_NAMES,
+    milestones=milestones,
 )

@@ -247,6 +247,30 @@ def success(config, si, data, info, touch) -> jax.Array:
     return in_drawer(config, drawer, poses[0, :3])
 
 
+MILESTONE_NAMES = ("handle_grasped", "drawer_open", "cube_grasped", "cube_lifted")
+
+
+def milestones(config, si, data, info, touch) -> jax.Array:
+    """(4,) bool milestones (MILESTONE_NAMES): the right hand holds the named drawer (grasp weld
+    or pinch on its handle); that drawer is out by half the expert's pull
+    (``expert_open / 2``, room for the cube); the left hand holds the cube; the cube's lowest
+    point is 5 cm above the table."""
+    v = variation(info["instruction"])
+    drawer = 1 + v
+
+    def holds(arm, obj):
+        return info["grasp"][arm, obj] | touch["pinch"][arm, obj]
+
+    opening = data.qpos[_slide_qpos_adr(si)[v]]
+    bottom = info["object_pose"][0, 2] - config.cube_half
+    return jnp.stack([
+        holds(1, drawer),
+        opening >= 0.5 * config.expert_open,
+        holds(0, 0),
+        bottom - scene.TABLE_TOP_Z >= 0.05,
+    ])  # fmt: skip
+
+
 def _slide_qpos_adr(si) -> jax.Array:
     """(3,) qpos addresses of the drawers' slides, in VARIATIONS order."""
     names = si.task_joint_names
@@ -348,4 +372,6 @@ TASK = base.TaskDef(
     size_keys=("cube_half",),
     mocap=mocap,
     joint_qpos=joint_qpos,
+    milestone_names=MILESTONE_NAMES,
+    milestones=milestones,
 )

@@ -62,6 +62,11 @@ DIRT_BIT = 128
 def default_config() -> ml_collections.ConfigDict:
     c = base.common_config()
     c.max_episode_steps = 120
+    # The cloud starts 2 mm above the table top: with the table (77 % of the rays) the
+    # five 9 mm particles are 1.6 of the 2048 points on average (16 demonstrations, 3
+    # frames each); without it the points are spread over the arms, tools and dirt. The
+    # dustpan plate's top (3 mm) and the dirt's upper halves stay in.
+    c.crop_lo = (scene.CROP_LO[0], scene.CROP_LO[1], scene.TABLE_TOP_Z + 0.002)
     # Broom (m, kg): head half sizes (long axis, face normal, height), handle half sizes.
     c.broom_head_half = (0.095, 0.015, 0.012)
     c.broom_handle_half = (0.008, 0.008, 0.085)
@@ -257,6 +262,23 @@ def success(config, si, data, info, touch) -> jax.Array:
     return jnp.all(inside_pan(config, poses[1], poses[2:, :3]))
 
 
+MILESTONE_NAMES = ("broom_grasped", "pan_grasped", "one_dirt_in", "three_dirt_in")
+
+
+def milestones(config, si, data, info, touch) -> jax.Array:
+    """(4,) bool milestones (MILESTONE_NAMES): the right hand holds the broom, the left hand
+    the dustpan (grasp weld or pinch on the object); at least one, and at least three, of
+    the five particles are inside the dustpan (the success needs all five)."""
+    del si, data
+
+    def holds(arm, obj):
+        return info["grasp"][arm, obj] | touch["pinch"][arm, obj]
+
+    poses = info["object_pose"]
+    inside = jnp.sum(inside_pan(config, poses[1], poses[2:, :3]))
+    return jnp.stack([holds(1, 0), holds(0, 1), inside >= 1, inside >= 3])
+
+
 def arc_point(center, e_x, e_y, radius, alpha) -> tuple[jax.Array, jax.Array]:
     """Head centre (..., 2) and head yaw (...) at arc angle ``alpha`` (...).
 
@@ -381,4 +403,6 @@ TASK = base.TaskDef(
     expert=expert,
     tracked_object=0,
     size_keys=("broom_head_half", "broom_handle_half"),
+    milestone_names=MILESTONE_NAMES,
+    milestones=milestones,
 )

@@ -65,6 +65,11 @@ AUTHORS_REPLAN = dict(push_box=10, lift_ball=5, lift_tray=10, put_item_in_drawer
 # 2.5 % and 5.0 % of 200, so its failure lies elsewhere). Not push_box, whose target plate
 # lies flat on the table.
 ABOVE_TABLE_TASKS = ("lift_ball", "handover_item_easy", "put_item_in_drawer")
+# Policy-input crop boxes of their own, as heights above the table top (m): sweep_to_dustpan
+# draws its points from the sweeping layer, 2 mm to 25 cm above the table (the broom's
+# handle top is at 19 cm): without it the arms are about 88 % of the points that are not
+# background, and the dirt about 1 of the 256.
+TASK_CROP_HEIGHTS = {"sweep_to_dustpan": (0.002, 0.25)}
 
 
 def known_tasks() -> tuple[str, ...]:
@@ -172,6 +177,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # handle: draw the policy's points from above it (ABOVE_TABLE_TASKS).
         c.data.crop_lo = (0.12, -0.60, TABLE_TOP_Z + 0.01)
         c.data.crop_hi = (0.92, 0.60, 1.50)
+    if task in TASK_CROP_HEIGHTS:
+        from envs_mjx.scene import TABLE_TOP_Z
+
+        lo, hi = TASK_CROP_HEIGHTS[task]
+        c.data.crop_lo = (0.12, -0.60, TABLE_TOP_Z + lo)
+        c.data.crop_hi = (0.92, 0.60, TABLE_TOP_Z + hi)
     # > 0: experiments.train sets train.num_steps to this many passes over the training
     # split once the store exists (rounded up); 0 keeps train.num_steps.
     c.train_epochs = 0

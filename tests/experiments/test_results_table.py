@@ -55,14 +55,33 @@ def test_the_mean_row_over_all_seven_tasks():
     assert mean == "| mean | 60.0 | 80.8 |"
 
 
-def test_readme_section_is_the_generated_one():
-    """The README's Results section is exactly what the committed results files give."""
+@pytest.mark.parametrize(
+    "page, renderer",
+    [("README.md", results_table.overview), (results_table.DETAILS, results_table.render)],
+)
+def test_results_pages_are_the_generated_ones(page, renderer):
+    """The README's Results section and docs/results.md are what the results files give."""
     records = list(sweep.iter_records(os.path.join(ROOT, sweep.RESULTS_DIR)))
-    with open(os.path.join(ROOT, "README.md")) as f:
-        readme = f.read()
-    assert results_table.current_section(readme) == results_table.render(records), (
-        "README.md's results section is stale: python -m experiments.results_table --write_readme"
+    with open(os.path.join(ROOT, page)) as f:
+        text = f.read()
+    assert results_table.current_section(text) == renderer(records), (
+        f"{page}'s results section is stale: python -m experiments.results_table --write_readme"
     )
+
+
+def test_overview_has_one_column_per_preset_and_every_task():
+    long = [_record("lift_ball", rate=0.25), _record("push_box", rate=0.5)]
+    recs = [_record("lift_ball", rate=0.75)] + [{**r, "preset": "cpu_long"} for r in long]
+    lines = results_table.overview(recs).splitlines()
+    assert next(ln for ln in lines if ln.startswith("| task")) == (
+        "| task | ppi, `cpu` | ppi, `cpu_long` | ppi, paper |"
+    )
+    row = next(ln for ln in lines if ln.startswith("| lift_ball"))
+    assert row.startswith("| lift_ball | 75.0 (") and "| 25.0 (" in row
+    assert row.endswith(f"| {paper_results.PPI_MEAN['lift_ball']:.1f} |")
+    assert sum(ln.startswith("| ") for ln in lines) == 1 + len(paper_results.TASKS) + 1
+    mean = next(ln for ln in lines if ln.startswith("| mean"))
+    assert mean == "| mean | 75.0 (1 of 7) | 37.5 (2 of 7) | 80.8 |"
 
 
 def test_replace_section_keeps_the_rest():

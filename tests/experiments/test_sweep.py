@@ -140,6 +140,9 @@ def test_eval_fields_convert_units():
     assert fields["keypose_position_error_mm"] == pytest.approx(30.0)
     assert fields["keypose_rotation_error_deg"] == pytest.approx(30.0)
     assert fields["pointflow_error_mm_median"] is None
+    assert fields["milestones"] is None  # a task without milestones
+    rates = {"grasped": 0.5, "lifted": 0.25}
+    assert sweep.eval_fields({**summary, "milestone_rates": rates})["milestones"] == rates
 
 
 def test_train_wall_time_adds_up_the_processes_of_a_resumed_run(tmp_path):

@@ -228,3 +228,17 @@ def test_summary_of_episodes():
     assert s["table_contacts_per_episode"] == 1.0
     assert s["table_contact_steps_per_episode"] == 0.75
     assert s["episodes_with_table_contact"] == 0.5
+
+
+def test_summary_rates_of_milestones():
+    episodes = {
+        "success": np.array([True, False, False, False]),
+        "final_success": np.array([True, False, False, False]),
+        "steps_to_success": np.array([40, -1, -1, -1]),
+        "milestone_grasped": np.array([True, True, True, False]),
+        "milestone_lifted": np.array([True, True, False, False]),
+    }
+    rates = evaluation.summarize_episodes(episodes)["milestone_rates"]
+    assert rates == {"grasped": 0.75, "lifted": 0.5}
+    del episodes["milestone_grasped"], episodes["milestone_lifted"]
+    assert "milestone_rates" not in evaluation.summarize_episodes(episodes)
