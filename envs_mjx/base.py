@@ -251,7 +251,8 @@ def geom_roles(m: mujoco.MjModel, si: scene.SceneInfo) -> GeomRoles:
         arm[si.hand_geoms[a]] = a
         finger[si.hand_geoms[a, 1:]] = (0, 1)
     seg = si.geom_segment
-    obj = np.where(seg >= 3, seg - 3, -1).astype(np.int32)
+    offset = scene.OBJECT_SEGMENT_OFFSET
+    obj = np.where(seg >= offset, seg - offset, -1).astype(np.int32)
     return GeomRoles(arm=arm, finger=finger, obj=obj, table=int(si.table_geom))
 
 
@@ -459,7 +460,8 @@ def make_context(task: TaskDef, config: ml_collections.ConfigDict) -> EnvContext
         max_geom_pairs=config.max_geom_pairs,
     )
     if variant.object_rgb is not None:
-        variants.recolor(mj_model, si.geom_segment, 3 + task.tracked_object, variant.object_rgb)
+        segment_id = scene.OBJECT_SEGMENT_OFFSET + task.tracked_object
+        variants.recolor(mj_model, si.geom_segment, segment_id, variant.object_rgb)
     mjx_model = mjx.put_model(mj_model)
     distractor_ids = np.array(
         [

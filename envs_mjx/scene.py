@@ -36,6 +36,13 @@ CROP_HI = (0.92, 0.60, 1.50)
 # world y (the arms' home orientation), xyzw: a half turn about x.
 DOWN_QUAT = (1.0, 0.0, 0.0, 0.0)
 DUMMY_MATERIAL = "dummy"
+# Segment ids of the point cloud (``obs["segment"]``, the demonstration store's
+# ``data/segment``): background, the arms, and OBJECT_SEGMENT_OFFSET + i for object i. The
+# policy library reads the same convention (``ppi_jax.observation``; equal by test).
+SEGMENT_BACKGROUND = 0
+SEGMENT_LEFT_ARM = 1
+SEGMENT_RIGHT_ARM = 2
+OBJECT_SEGMENT_OFFSET = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,7 +240,7 @@ def geom_segments(m: mujoco.MjModel, object_bodies: Sequence[int]) -> np.ndarray
     Returns:
       (ngeom,) int32.
     """
-    seg = np.zeros(m.ngeom, np.int32)
+    seg = np.full(m.ngeom, SEGMENT_BACKGROUND, np.int32)
     object_index = {int(b): i for i, b in enumerate(object_bodies)}
     for g in range(m.ngeom):
         body = int(m.geom_bodyid[g])
@@ -242,11 +249,11 @@ def geom_segments(m: mujoco.MjModel, object_bodies: Sequence[int]) -> np.ndarray
         name = m.body(top).name if body != 0 else m.geom(g).name
         owner = _owner_object(m, body, object_index)
         if owner >= 0:
-            seg[g] = 3 + owner
+            seg[g] = OBJECT_SEGMENT_OFFSET + owner
         elif name.startswith(ARM_PREFIXES[0]):
-            seg[g] = 1
+            seg[g] = SEGMENT_LEFT_ARM
         elif name.startswith(ARM_PREFIXES[1]):
-            seg[g] = 2
+            seg[g] = SEGMENT_RIGHT_ARM
     return seg
 
 

@@ -65,17 +65,17 @@ def random_init_config(task: str, preset: str, variant: str):
 def observe(env, cfg, run_config, key) -> dict:
     """The policy input at the env's reset: a batch of one (``policy_adapter``)."""
     from experiments import policy_adapter
+    from ppi_jax import observation
     from ppi_jax.data import input_crop
 
-    segment = policy_adapter.OBJECT_SEGMENT_OFFSET + int(env.tracked_object)
     crop = input_crop(run_config.data) if run_config is not None and "data" in run_config else None
 
     @jax.jit
     def reset_and_observe(key):
         reset_key, query_key, obs_key = jax.random.split(key, 3)
         state = env.reset(reset_key)
-        queries = policy_adapter.query_points(
-            state.obs["points"], state.obs["segment"], segment, int(cfg.num_query), query_key
+        queries = observation.first_frame_queries(
+            query_key, state.obs, env.tracked_object, int(cfg.num_query)
         )
         return policy_adapter.observation(state, queries, cfg, obs_key, crop)
 

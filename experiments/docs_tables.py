@@ -6,9 +6,9 @@
 
 Each generated table sits between ``<!-- table:NAME -->`` and ``<!-- /table:NAME -->`` in
 the page and is never edited by hand: its numbers come from the JSON files that
-``experiments.bench_*`` and ``experiments.profile_step`` wrote (``benchmarks/<machine>_<date>/``),
-so they are not copied by hand. `TABLES` names each table's files and the commit of the
-code each file timed. The renderers are pure functions of the loaded JSON.
+the ``experiments.bench`` tools wrote (``benchmarks/<machine>_<date>/``), so they are not
+copied by hand. `TABLES` names each table's files and the commit of the code each file
+timed. The renderers are pure functions of the loaded JSON.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def _overrides(row_overrides: list[str]) -> str:
 
 
 def render_inference(records: list[tuple[dict, str]]) -> str:
-    """`bench_inference` JSON files -> one Markdown table (a row per file and case)."""
+    """`experiments.bench.inference` JSON files -> one Markdown table (a row per file and case)."""
     head = records[0][0]
     lines = [
         f"{head['machine']}; jax {head['jax']}; dtype {head['dtype']}; batch-1 latency of one "
@@ -69,7 +69,7 @@ def render_inference(records: list[tuple[dict, str]]) -> str:
 
 
 def render_training(records: list[tuple[dict, str]]) -> str:
-    """`bench_train` JSON files -> one Markdown table."""
+    """`experiments.bench.train` JSON files -> one Markdown table."""
     env = records[0][0]["environment"]
     lines = [
         f"{env['device']} x{env['num_devices']} ({env['backend']}), {env['cpu_count']} CPU "
@@ -91,7 +91,7 @@ def render_training(records: list[tuple[dict, str]]) -> str:
 
 
 def render_attention(records: list[tuple[dict, str]]) -> str:
-    """`bench_attention` JSON -> its per-call table and the per-step sum."""
+    """`experiments.bench.attention` JSON -> its per-call table and the per-step sum."""
     data, code = records[0]
     a = data["args"]
     lines = [
@@ -118,7 +118,7 @@ def render_attention(records: list[tuple[dict, str]]) -> str:
 
 
 def render_profile(records: list[tuple[dict, str]], top: int = 8) -> str:
-    """`profile_step` summary JSON -> the call's totals and its top source lines."""
+    """`experiments.bench.profile_step` summary JSON -> one call's totals, its top source lines."""
     data, code = records[0]
     r = data["results"][0]
     lines = [
@@ -136,7 +136,7 @@ def render_profile(records: list[tuple[dict, str]], top: int = 8) -> str:
 
 
 def render_profile_totals(records: list[tuple[dict, str]]) -> str:
-    """`profile_step` summary JSON -> one row of totals per profiled entry."""
+    """`experiments.bench.profile_step` summary JSON -> one row of totals per profiled entry."""
     data, code = records[0]
     lines = [
         f"{data['device']}, jax {data['jax']}, {data['dtype']}, logs of `{code}`; device "

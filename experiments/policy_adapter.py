@@ -2,16 +2,14 @@
 
 The PPI policy (ppi_jax) sees a batch of observations ``points, features,
 proprio, query_points, lang``; an envs_mjx rollout calls a policy on ONE env
-state. This adapter builds the observation the way ``ppi_jax.data`` builds
-training samples:
+state. This adapter builds that observation with the functions the training
+batches use (``ppi_jax.observation``, the observation contract):
 
-- ``points``/``features``: ``model.num_points`` points drawn uniformly without
-  replacement from the env's cloud (inside the training crop box
-  ``data.crop_lo/hi`` when one is set), features = colours quantised to 8
-  bits like the stored demonstrations;
-- ``query_points``: ``model.num_query`` points of the tracked object
-  (segment ``3 + env.tracked_object``) in the FIRST frame of the episode,
-  chosen once in ``init`` and kept in the rollout carry;
+- ``points``/``features``: ``model.num_points`` points drawn from the env's cloud
+  inside the training crop box ``data.crop_lo/hi`` (all points when none is set),
+  features = the colours quantised to 8 bits like the stored demonstrations;
+- ``query_points``: ``model.num_query`` points of the tracked object in the FIRST
+  frame of the episode, chosen once in ``init`` and kept in the rollout carry;
 - ``lang``: the one-hot instruction id, zero-padded to ``model.lang_dim``;
 - ``proprio``: the hands' current poses.
 
@@ -34,25 +32,27 @@ import jax
 import jax.numpy as jnp
 
 from envs_mjx.rollout import Policy as RolloutPolicy
-from ppi_jax import pointcloud, presets
-
-OBJECT_SEGMENT_OFFSET = 3
-
-
-def instruction_one_hot(instruction: jax.Array, lang_dim: int) -> jax.Array:
-    """() int instruction id -> (lang_dim,) one-hot (all zeros if out of range)."""
-    return jax.nn.one_hot(instruction, lang_dim, dtype=jnp.float32)
+from ppi_jax import observation as contract
+from ppi_jax import presets
 
 
 def quantise_colors(colors: jax.Array) -> jax.Array:
-    """Colours in [0, 1] rounded to 8 bits, as the demonstration store keeps them."""
-    return jnp.round(jnp.clip(colors, 0.0, 1.0) * 255.0) / 255.0
+    """(..., 3) colours in [0, 1] -> (..., 3) features of their bytes (``color_features``)."""
+    return contract.color_features(colors)
 
 
 def query_points(points, segment, segment_id: int, num_query: int, key) -> jax.Array:
-    """(N, 3), (N,) -> (num_query, 3) points of one entity (uniform, distinct when possible)."""
-    idx = pointcloud.sample_valid(key, segment == segment_id, num_query)
-    return points[idx]
+    """(N, 3), (N,) -> (num_query, 3) points of segment ``segment_id`` (``sample_queries``).
+
+    ``observation.first_frame_queries`` gives those of the tracked object.
+    """
+    idx = contract.sample_queries(key, jnp.asarray(segment) == segment_id, num_query)
+    return jnp.asarray(points)[idx]
+
+
+def frame_observation(state) -> dict:
+    """An env state's observation dict with its instruction id (``observation`` module)."""
+    return {**state.obs, "instruction": state.info["instruction"]}
 
 
 def observation(state, queries: jax.Array, cfg, key: jax.Array, crop=None) -> dict:
@@ -60,22 +60,11 @@ def observation(state, queries: jax.Array, cfg, key: jax.Array, crop=None) -> di
 
     ``crop``: optional ``(lo, hi)`` box the points are drawn from (``data.input_crop``).
     """
-    obs = state.obs
-    n = obs["points"].shape[0]
-    if cfg.num_points > n:
-        raise ValueError(f"the env gives {n} points; model.num_points={cfg.num_points} needs more")
-    if crop is None:
-        valid = jnp.ones((n,), bool)
-    else:
-        valid = pointcloud.crop_mask(obs["points"], crop[0], crop[1])
-    idx = pointcloud.sample_valid(key, valid, cfg.num_points)
-    return {
-        "points": obs["points"][idx][None],
-        "features": quantise_colors(obs["colors"][idx])[None],
-        "proprio": obs["proprio"][None],
-        "query_points": queries[None],
-        "lang": instruction_one_hot(state.info["instruction"], cfg.lang_dim)[None],
-    }
+    inputs = contract.observe(
+        key, frame_observation(state), queries, num_points=int(cfg.num_points),
+        lang_dim=int(cfg.lang_dim), crop=crop,
+    )  # fmt: skip
+    return {name: value[None] for name, value in inputs.items()}
 
 
 def chunk_to_env_actions(actions: jax.Array) -> jax.Array:
@@ -100,14 +89,13 @@ def make_rollout_policy(
       sampler, steps: override the model's sampler / number of denoising steps.
     """
     cfg = policy.config
-    segment_id = OBJECT_SEGMENT_OFFSET + int(tracked_object)
     use_pf, use_kp, _ = presets.stages(cfg)
     k, nq = int(cfg.num_keyposes), int(cfg.num_query)
     interfaces = {"keyposes": ((2, k, 8), use_kp), "pointflow": ((k, nq, 3), use_pf)}
 
     def init(params, state, key):
         del params
-        queries = query_points(state.obs["points"], state.obs["segment"], segment_id, nq, key)
+        queries = contract.first_frame_queries(key, state.obs, tracked_object, nq)
         carry = {"query_points": queries}
         carry.update({name: jnp.zeros(shape) for name, (shape, used) in interfaces.items()
                       if used})  # fmt: skip

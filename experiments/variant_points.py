@@ -39,13 +39,13 @@ def scene_points(task: str, variant: str, episodes: int, seed: int = 0) -> dict:
     from experiments import evaluate as harness
     from experiments import policy_adapter
     from experiments.configs import ppi as ppi_configs
-    from ppi_jax import pointcloud
+    from ppi_jax import observation
     from ppi_jax.data import input_crop
 
     config = ppi_configs.get_config(f"{task},cpu")
     env = harness.make_env(task, variant, run_config=config)
     cfg, crop = config.model, input_crop(config.data)
-    tracked = 3 + int(env.tracked_object)
+    tracked = observation.object_segment_id(env.tracked_object)
 
     def observe(key):
         reset_key, obs_key = jax.random.split(key)
@@ -54,9 +54,9 @@ def scene_points(task: str, variant: str, episodes: int, seed: int = 0) -> dict:
         obs = policy_adapter.observation(state, queries, cfg, obs_key, crop=crop)
         # The adapter's own draw of points, repeated to read their segment ids.
         points = state.obs["points"]
-        valid = (jnp.ones(points.shape[:1], bool) if crop is None
-                 else pointcloud.crop_mask(points, crop[0], crop[1]))  # fmt: skip
-        idx = pointcloud.sample_valid(obs_key, valid, cfg.num_points)
+        idx = observation.sample_points(
+            obs_key, observation.crop_mask(points, crop), int(cfg.num_points)
+        )
         same = jnp.all(points[idx] == obs["points"][0])
         return obs["features"][0], state.obs["segment"][idx], same
 
@@ -66,11 +66,13 @@ def scene_points(task: str, variant: str, episodes: int, seed: int = 0) -> dict:
         raise RuntimeError("the adapter's point draw changed: segment ids would not line up")
     features, segments = np.asarray(features), np.asarray(segments)
     on_object = segments == tracked
+    on_objects = segments >= observation.OBJECT_SEGMENT_OFFSET
+    arm_ids = (observation.SEGMENT_LEFT_ARM, observation.SEGMENT_RIGHT_ARM)
     shares = {
         "object": float(on_object.mean()),
-        "other_objects": float(((segments >= 3) & ~on_object).mean()),
-        "arms": float(((segments == 1) | (segments == 2)).mean()),
-        "background": float((segments == 0).mean()),
+        "other_objects": float((on_objects & ~on_object).mean()),
+        "arms": float(np.isin(segments, arm_ids).mean()),
+        "background": float((segments == observation.SEGMENT_BACKGROUND).mean()),
     }
     object_rgb = features[on_object].mean(axis=0) if on_object.any() else np.full(3, np.nan)
     return {

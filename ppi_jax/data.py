@@ -21,6 +21,10 @@ Every timestep of every episode is a sample. Its inputs and targets:
   keyposes          (2, K, 8)         commands at the next K keyframes
   pointflow         (K, Nq, 3)        query points carried to the next K keyframes
 
+The inputs follow the observation contract (``ppi_jax.observation``: crop, draw rules,
+features, one-hot, segment ids), which closed-loop inference follows too; the draws
+here use seeded numpy generators.
+
 Labels (``ppi_jax.labels``) and per-episode position/feature bounds are
 computed once and cached beside the store as ``<store>.labels-<hash>.npz``
 (no pickle). The file holds a fingerprint of the store's attributes, episode
@@ -53,13 +57,11 @@ import numpy as np
 import zarr
 from zarr.core.sync import sync
 
-from ppi_jax import errors, labels, normalize
+from ppi_jax import errors, labels, normalize, observation
 
 FORMAT_NAME = "ppi_jax.envs_mjx.demos"
 FORMAT_VERSION = 1
 CACHE_VERSION = 1
-# Segment ids of the store layout: 0 background, 1 left arm, 2 right arm, 3 + i object i.
-OBJECT_SEGMENT_OFFSET = 3
 REQUIRED_DATA = ("points", "colors", "segment", "proprio", "action", "joint_vel", "object_pose")
 NORMALIZER_MODES = ("data", "crop")
 # Stream ids that keep the seeded generators of different purposes apart.
@@ -380,7 +382,7 @@ def episode_labels(
         frames["points"][0],
         frames["segment"][0],
         pose[0],
-        OBJECT_SEGMENT_OFFSET + tracked_object,
+        observation.object_segment_id(tracked_object),
         settings.num_query,
         rng,
     )
@@ -404,8 +406,10 @@ def _episode_bounds(frames: dict, lab: dict) -> tuple[np.ndarray, ...]:
             lab["pointflow"].reshape(-1, 3),
         ]
     )
-    feats = colors_to_features(frames["colors"]).reshape(-1, 3)
-    return positions.min(0), positions.max(0), feats.min(0), feats.max(0)
+    colors = np.asarray(frames["colors"]).reshape(-1, 3)
+    # Features grow with the colour byte: the bounds are the features of the extreme bytes.
+    flo, fhi = observation.color_features(np.stack([colors.min(0), colors.max(0)]), xp=np)
+    return positions.min(0), positions.max(0), flo, fhi
 
 
 def compute_labels(store: dict, settings: LabelSettings, path: str = "") -> dict[str, np.ndarray]:
@@ -557,11 +561,6 @@ def fit_normalizer(
     raise errors.ConfigError(f"data.normalizer={mode!r}; valid: {NORMALIZER_MODES}")
 
 
-def colors_to_features(colors: np.ndarray) -> np.ndarray:
-    """uint8 colours (..., 3) -> float32 features in [0, 1]."""
-    return np.asarray(colors, np.float32) / np.float32(255.0)
-
-
 # ---------------------------------------------------------------------------- dataset
 class Dataset(NamedTuple):
     """A store in memory with its labels, split and normaliser.
@@ -596,8 +595,9 @@ def input_crop(data_cfg) -> tuple | None:
     """The policy-input crop box ``(lo, hi)`` of a data config, None when unset.
 
     ``data.crop_lo``/``data.crop_hi`` (world units) select the points a sample
-    is drawn from, before subsampling to ``model.num_points``; the same box
-    must be applied at inference (``experiments/policy_adapter.py`` does).
+    is drawn from, before subsampling to ``model.num_points``
+    (``observation.crop_mask``); inference applies the same box
+    (``experiments/policy_adapter.py``).
     """
     lo, hi = tuple(data_cfg.get("crop_lo", ())), tuple(data_cfg.get("crop_hi", ()))
     if not lo and not hi:
@@ -681,57 +681,33 @@ def num_batches(num_frames: int, batch_size: int) -> int:
 
 
 def subsample_indices(rng: np.random.Generator, valid: np.ndarray, k: int) -> np.ndarray:
-    """(B, k) random indices of the valid points of each row.
+    """(B, N) bool -> (B, k) random indices of the valid points of each row.
 
-    Same rule as ``pointcloud.sample_valid`` (used at inference): with V valid
-    points in a row, a uniformly random k-subset when V >= k; otherwise every
-    valid point once and the other slots drawn uniformly from the valid ones
-    (index 0 everywhere if V == 0).
-
-    Args:
-      valid: (B, N) bool.
+    ``observation.sample_points_host``: the rule of ``observation.sample_points``
+    (used at inference) with a numpy generator.
     """
-    b, n = valid.shape
-    if k == n and valid.all():
-        return np.broadcast_to(np.arange(n), (b, n))
-    scores = np.where(valid, rng.random((b, n)), -1.0)
-    idx = np.argpartition(-scores, k - 1, axis=1)[:, :k]
-    short = np.flatnonzero(valid.sum(1) < k)
-    for row in short:  # rare: fewer valid points than wanted
-        choices = np.flatnonzero(valid[row])
-        if choices.size == 0:
-            idx[row] = 0
-            continue
-        slots = ~valid[row, idx[row]]
-        idx[row, slots] = rng.choice(choices, size=int(slots.sum()))
-    return idx
-
-
-def crop_mask(points: np.ndarray, crop: tuple | None) -> np.ndarray:
-    """(..., N, 3) -> (..., N) bool inside the closed box ``crop = (lo, hi)`` (all if None)."""
-    if crop is None:
-        return np.ones(points.shape[:-1], bool)
-    lo, hi = crop
-    return np.all((points >= lo) & (points <= hi), axis=-1)
+    return observation.sample_points_host(rng, valid, k)
 
 
 def make_batch(ds: Dataset, frames: np.ndarray, rng: np.random.Generator) -> dict:
     """Inputs and targets of the samples ``frames`` (B,) as numpy arrays.
 
-    Shapes as in ``policy.expected_shapes`` with B = len(frames).
+    Shapes as in ``policy.expected_shapes`` with B = len(frames). The inputs are
+    ``observation.policy_inputs`` (in numpy) of the frames, with ``ds.num_points``
+    points drawn by ``subsample_indices`` from those inside the crop box.
     """
-    points = ds.points[frames]
-    idx = subsample_indices(rng, crop_mask(points, ds.crop), ds.num_points)
-    points = np.take_along_axis(points, idx[..., None], axis=1)
-    colors = np.take_along_axis(ds.colors[frames], idx[..., None], axis=1)
-    lang = np.zeros((len(frames), ds.lang_dim), np.float32)
-    lang[np.arange(len(frames)), ds.instruction[frames]] = 1.0
-    return {
-        "points": points,
-        "features": colors_to_features(colors),
+    frame_obs = {
+        "points": ds.points[frames],
+        "colors": ds.colors[frames],
         "proprio": ds.proprio[frames],
-        "query_points": ds.query_points[ds.episode[frames]],
-        "lang": lang,
+        "instruction": ds.instruction[frames],
+    }
+    valid = observation.crop_mask(frame_obs["points"], ds.crop, xp=np)
+    idx = subsample_indices(rng, valid, ds.num_points)
+    queries = ds.query_points[ds.episode[frames]]
+    inputs = observation.policy_inputs(frame_obs, idx, queries, ds.lang_dim, xp=np)
+    return {
+        **inputs,
         "actions": ds.actions[frames],
         "keyposes": ds.keyposes[frames],
         "pointflow": ds.pointflow[frames],
@@ -855,7 +831,7 @@ def write_synthetic_store(
 ) -> None:
     """Writes a small store in the demonstration layout (tests and benchmarks).
 
-    Each episode: a ball (object 0, segment 3) at a random spot is carried up
+    Each episode: a ball (object 0, segment ``object_segment_id(0)``) at a random spot is carried up
     by the left hand along a straight line while rotating about z; the right
     hand holds still. The left gripper closes at a third of the episode.
     Joint velocities are the hands' finite differences spread over the arm
@@ -887,8 +863,11 @@ def write_synthetic_store(
             [rng.uniform([0.2, -0.5], [0.8, 0.5], (t, n - m, 2)), np.full((t, n - m, 1), 0.75)],
             -1,
         )
-        segment = np.concatenate([np.full((t, m), 3), np.zeros((t, n - m))], 1)
-        colors = np.where(segment[..., None] == 3, [220, 40, 30], [120, 110, 100])
+        ball_id = observation.object_segment_id(0)
+        segment = np.concatenate(
+            [np.full((t, m), ball_id), np.full((t, n - m), observation.SEGMENT_BACKGROUND)], 1
+        )
+        colors = np.where(segment[..., None] == ball_id, [220, 40, 30], [120, 110, 100])
         speed = np.linalg.norm(np.diff(left[:, :3], axis=0, prepend=left[:1, :3]), axis=-1)
         vel = np.zeros((t, 2, arm_joints + 2))
         vel[:, 0, :arm_joints] = 20.0 * speed[:, None]

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ppi_jax import observation
+
 
 def gripper_closed(open_: np.ndarray) -> np.ndarray:
     """Binary gripper state from openness in [0, 1]: (...,) -> (...,) bool."""
@@ -191,18 +193,18 @@ def object_points_in_object_frame(
       points0: (N, 3) world points at frame 0; segment0: (N,) entity ids.
       object_pose0: (7,) [xyz, qxyzw] object pose at frame 0.
       segment_id: entity id of the tracked object.
-      num_query: how many points to keep (repeats when fewer are visible).
+      num_query: how many points to keep (``observation.sample_queries_host``: drawn
+        with replacement when fewer are visible).
       rng: the dataset-seeded generator choosing the points.
     Returns:
       (num_query, 3) points in the object frame.
     """
     mask = np.asarray(segment0) == segment_id
-    idx = np.flatnonzero(mask)
-    if idx.size == 0:
+    if not mask.any():
         raise ValueError(
             f"no point of segment {segment_id} at frame 0: the tracked object is not visible"
         )
-    chosen = rng.choice(idx, size=num_query, replace=idx.size < num_query)
+    chosen = observation.sample_queries_host(rng, mask, num_query)
     r = _quat_to_matrix(np.asarray(object_pose0[3:7], np.float64))
     local = (np.asarray(points0[chosen], np.float64) - object_pose0[:3]) @ r
     return local

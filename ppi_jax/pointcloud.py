@@ -41,20 +41,21 @@ def _check_positive_int(name: str, value) -> None:
         raise ValueError(f"{name}: expected a positive Python int, got {value!r}")
 
 
-def crop_mask(points: jnp.ndarray, lo, hi) -> jnp.ndarray:
+def crop_mask(points: jnp.ndarray, lo, hi, *, xp=jnp) -> jnp.ndarray:
     """Points inside the closed axis-aligned box ``lo <= p <= hi``.
 
     Args:
       points: (..., N, 3).
       lo, hi: (3,) box corners (or anything broadcastable to ``points``).
+      xp: the array module, ``jax.numpy`` or ``numpy`` (host arrays, same result).
     Returns:
       (..., N) bool.
     """
-    points = jnp.asarray(points)
+    points = xp.asarray(points)
     if points.ndim < 2 or points.shape[-1] != 3:
         raise ValueError(f"points: expected shape (..., N, 3), got {tuple(points.shape)}")
-    lo, hi = jnp.asarray(lo), jnp.asarray(hi)
-    return jnp.all((points >= lo) & (points <= hi), axis=-1)
+    lo, hi = xp.asarray(lo), xp.asarray(hi)
+    return xp.all((points >= lo) & (points <= hi), axis=-1)
 
 
 def sample_valid(key: jax.Array, valid: jnp.ndarray, num: int) -> jnp.ndarray:
@@ -196,7 +197,7 @@ def farthest_point_sample(
       unroll: loop iterations per trip of the compiled loop (same result for
         any value). On a GPU each trip pays a loop-condition round trip, so
         unrolling cuts the overhead of the 3072-step loop of the paper preset
-        (``experiments/bench_fps.py`` measures it).
+        (``experiments/bench/fps.py`` measures it).
       implementation: ``"xla"`` (this loop), ``"pallas"`` (the whole loop in one GPU
         kernel per cloud, `ppi_jax.fps_pallas`; interpreted off GPU, slowly) or
         ``"auto"`` (pallas on a GPU, else xla). Same indices (tests).

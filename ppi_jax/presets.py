@@ -150,7 +150,7 @@ def _base() -> ml_collections.ConfigDict:
     # Farthest point sampling: "xla" (a loop of small kernels), "pallas" (one GPU kernel per
     # cloud, ppi_jax.fps_pallas) or "auto" (pallas on a GPU, else xla); same indices. On an
     # H100 the kernel is 3.4-5.2x faster than the loop (docs/benchmarks.md,
-    # experiments/bench_fps.py).
+    # experiments/bench/fps.py).
     c.fps_implementation = "auto"
     c.diffusion = ml_collections.ConfigDict(
         dict(

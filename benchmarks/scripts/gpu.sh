@@ -27,7 +27,7 @@
 #                         commit's ppi_jax, experiments, envs_mjx: `git archive REV ppi_jax
 #                         experiments envs_mjx | tar -x -C .baseline`; carry it) and with this
 #                         tree, alternating, twice (AB_ROUNDS=1: once); outputs
-#                         infer_ab_{base,new}{1,2}.*; both timed by this tree's bench_inference
+#                         infer_ab_{base,new}{1,2}.*; both timed by this tree's benchmark
 #   fps [60 + 40]         the FPS kernel alone: XLA loop vs Pallas kernel warps x store settings,
 #                         at the paper's levels, then the simple preset's (512 -> 256 -> 64)
 #   profile_infer [160]   where batch-1 sample spends its time (simple DDIM 5, paper DDIM 20):
@@ -46,22 +46,23 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee $OUT/gpu.txt
 
-bench="python3 -m experiments.bench_env --task lift_tray --batches 4096 --physics_steps 100 --control_steps 5 --repeats 3 --c_threads 0"
-train_cmd="python3 -m experiments.bench_train --presets paper --dtype bfloat16 --attention cudnn --steps 10 --repeats 2"
+bench="python3 -m experiments.bench.env --task lift_tray --batches 4096 --physics_steps 100 --control_steps 5 --repeats 3 --c_threads 0"
+train_cmd="python3 -m experiments.bench.train --presets paper --dtype bfloat16 --attention cudnn --steps 10 --repeats 2"
 cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 
-# env_run NAME TIMEOUT [bench_env flags...]: one bench_env run, output as $OUT/NAME.{json,txt}.
+# env_run NAME TIMEOUT [flags...]: one experiments.bench.env run, output as
+# $OUT/NAME.{json,txt}.
 env_run() {
   local name=$1 limit=$2
   shift 2
   timeout "$limit" $bench "$@" --out $OUT/$name.json 2>&1 | grep -v "Failed to import" | tee $OUT/$name.txt
 }
-# infer_run NAME TIMEOUT CASES FLAGS...: bench_inference once per XLA_FLAGS value.
+# infer_run NAME TIMEOUT CASES FLAGS...: experiments.bench.inference once per XLA_FLAGS.
 infer_run() {
   local name=$1 limit=$2 cases=$3 flags
   shift 3
   for flags in "$@"; do
-    XLA_FLAGS="$flags" timeout "$limit" python3 -m experiments.bench_inference --cases "$cases" \
+    XLA_FLAGS="$flags" timeout "$limit" python3 -m experiments.bench.inference --cases "$cases" \
       --batches 1 --dtype bfloat16 --repeats 10 --out $OUT/$name.json 2>&1 | grep -v "Failed to import" \
       | tail -3 | sed "s|^|[$flags] |" | tee -a $OUT/$name.txt
   done
@@ -81,13 +82,13 @@ expert() {
     | grep -v "Failed to import" | tail -4 | tee $OUT/expert_cap48.txt
 }
 profile_env() {
-  timeout 200 python3 -m experiments.profile_step --repeats 2 --top 30 \
+  timeout 200 python3 -m experiments.bench.profile_step --repeats 2 --top 30 \
     --what env:lift_tray:4096:physics,env:lift_tray:4096:control --out $OUT/prof_env 2>&1 \
     | grep -v "Failed to import" | tee $OUT/prof_env.txt | head -50
   rm -rf $OUT/prof_env/*/plugins
 }
 pointnet_ops() {
-  timeout 90 python3 -m experiments.bench_pointnet_ops --batch 64 --no_top_k --repeats 5 \
+  timeout 90 python3 -m experiments.bench.pointnet_ops --batch 64 --no_top_k --repeats 5 \
     --out $OUT/pointnet_ops.json 2>&1 | grep -v "Failed to import" | tee $OUT/pointnet_ops.txt
 }
 train() {
@@ -106,13 +107,14 @@ infer_all() {
 infer_ab() {
   [ -d .baseline/ppi_jax ] || { echo "infer_ab: no .baseline/ppi_jax (see the header)"; return; }
   # Both sides timed by this tree's benchmark (it times more carefully than older copies).
-  cp experiments/bench_inference.py .baseline/experiments/
+  rm -rf .baseline/experiments/bench && cp -r experiments/bench .baseline/experiments/
+  cp experiments/overrides.py .baseline/experiments/  # read by experiments/bench/common.py
   local r code dir
   for r in $(seq "${AB_ROUNDS:-2}"); do
     for code in base new; do
       dir=$PWD
       [ $code = base ] && dir=$PWD/.baseline
-      (cd "$dir" && PYTHONPATH=/tmp/site:$dir timeout 90 python3 -m experiments.bench_inference \
+      (cd "$dir" && PYTHONPATH=/tmp/site:$dir timeout 90 python3 -m experiments.bench.inference \
         --cases simple_ddim5,paper_ddim20 --batches 1 --dtype bfloat16 --repeats 10 \
         --out $OUT/infer_ab_$code$r.json 2>&1 | grep -v "Failed to import" \
         | tee $OUT/infer_ab_$code$r.txt | tail -3 | sed "s|^|[$code$r] |")
@@ -120,16 +122,16 @@ infer_ab() {
   done
 }
 fps() {
-  timeout 60 python3 -m experiments.bench_fps --unrolls 8 --pallas --repeats 10 \
+  timeout 60 python3 -m experiments.bench.fps --unrolls 8 --pallas --repeats 10 \
     --pallas_configs 4:select,8:select,16:select,8:scalar,16:scalar \
     --out $OUT/fps.json 2>&1 | grep -v "Failed to import" | tee $OUT/fps.txt
-  timeout 40 python3 -m experiments.bench_fps --unrolls 8 --pallas --repeats 10 \
+  timeout 40 python3 -m experiments.bench.fps --unrolls 8 --pallas --repeats 10 \
     --levels simple --pallas_configs 1:select,2:select,4:select,8:select,1:scalar,2:scalar \
     --out $OUT/fps_simple.json 2>&1 | grep -v "Failed to import" | tee $OUT/fps_simple.txt
 }
 # Command buffers off, so every kernel maps to its HLO op and source line.
 profile_infer() {
-  XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout 160 python3 -m experiments.profile_step \
+  XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout 160 python3 -m experiments.bench.profile_step \
     --dtype bfloat16 --repeats 5 --top 40 --what sample:simple:1:ddim:5,sample:paper:1:ddim:20 \
     --out $OUT/prof_infer 2>&1 \
     | grep -v "Failed to import" | tee $OUT/prof_infer.txt | grep "^##"

@@ -11,7 +11,7 @@ import pytest
 import zarr
 from test_rollout import make_toy_env
 
-from envs_mjx import demos
+from envs_mjx import demos, scene
 from envs_mjx.rollout import episode_keys, expert_policy, rollout_episodes
 
 SETTLE = 2
@@ -253,7 +253,7 @@ def test_lift_ball_demos_are_deterministic(tmp_path):
     assert demo["data"]["points"].shape == (frames, 64, 3)
     assert demo["data"]["colors"].dtype == np.uint8
     assert demo["data"]["segment"].dtype == np.int16
-    assert demo["data"]["segment"].max() <= 2 + env.n_objects
+    assert demo["data"]["segment"].max() < scene.OBJECT_SEGMENT_OFFSET + env.n_objects
     assert demo["data"]["joint_pos"].shape == demo["data"]["joint_vel"].shape == (frames, 18)
     assert demo["data"]["object_pose"].shape == (frames, env.n_objects, 7)
     assert demo["attrs"]["task"] == "lift_ball" and demo["attrs"]["env_config"]["num_points"] == 64

@@ -348,7 +348,8 @@ def test_sweep_contacts_are_few_and_only_where_needed(sweep_env):
     assert len(pairs) <= 70  # compile time grows with the pair groups and their count
     by_kind = collections.Counter()
     for g1, g2, _ in pairs:
-        objs = sorted(int(s) - 3 for s in (seg[g1], seg[g2]) if s >= 3)
+        offset = scene.OBJECT_SEGMENT_OFFSET
+        objs = sorted(int(s) - offset for s in (seg[g1], seg[g2]) if s >= offset)
         for g, other in ((g1, g2), (g2, g1)):
             if g in hand:
                 obj = int(seg[other]) - 3

@@ -13,7 +13,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from envs_mjx import base, registry
+from envs_mjx import base, registry, scene
 from envs_mjx.rollout import expert_policy, rollout
 
 TASKS = registry.ALL_TASKS
@@ -154,7 +154,8 @@ def test_expert_rollout(name):
     lo, hi = np.asarray(env.config.crop_lo), np.asarray(env.config.crop_hi)
     assert np.all(obs["points"] >= lo - 1e-5) and np.all(obs["points"] <= hi + 1e-5)
     assert np.all((obs["colors"] >= 0) & (obs["colors"] <= 1))
-    assert obs["segment"].min() >= 0 and obs["segment"].max() < 3 + env.n_objects
+    assert obs["segment"].min() >= 0
+    assert obs["segment"].max() < scene.OBJECT_SEGMENT_OFFSET + env.n_objects
     # Both arms and the tracked object are seen in the first frame.
     first = obs["segment"][:, 0]
     for entity in (1, 2, 3 + env.tracked_object):
@@ -168,6 +169,8 @@ def test_expert_rollout(name):
     assert np.all(np.asarray(out["success"])), out["steps_to_success"]
     assert np.all(np.asarray(out["final_success"]))
     assert float(np.max(out["metrics"]["table_contacts_max"])) == 0.0
+    if env.milestone_names:  # the expert passes every milestone on every seed
+        np.testing.assert_array_equal(out["metrics"]["milestones_max"], 1.0)
 
     grasp = info["grasp"]  # (4, T, 2, n)
     if name == "push_box":

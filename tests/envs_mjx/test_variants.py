@@ -15,6 +15,7 @@ import pytest
 
 import envs_mjx
 from envs_mjx import base, registry, variants
+from envs_mjx.scene import OBJECT_SEGMENT_OFFSET
 
 # Every model array that shapes the dynamics of the task's bodies (visual ones excluded).
 PHYSICS_FIELDS = (
@@ -56,7 +57,7 @@ def test_unknown_variant_is_a_clear_error():
 def test_every_task_variant_changes_the_model_as_documented(task, default_envs):
     ref = default_envs[task]
     seg = ref.scene.geom_segment
-    tracked = np.flatnonzero(seg == 3 + ref.tracked_object)
+    tracked = np.flatnonzero(seg == OBJECT_SEGMENT_OFFSET + ref.tracked_object)
     assert tracked.size
     # unseen_color: exactly the tracked object's geoms change colour.
     env = _model(task, "unseen_color")
@@ -123,7 +124,7 @@ def _assert_obs_change(task: str, name: str, ref_obs: dict, obs: dict, env) -> N
     # Robot state is never affected.
     np.testing.assert_array_equal(obs["proprio"], ref_obs["proprio"])
     if name == "unseen_color":
-        picked = obs["segment"] == 3 + env.tracked_object
+        picked = obs["segment"] == OBJECT_SEGMENT_OFFSET + env.tracked_object
         assert picked.sum() >= 3, task  # a 5 cm cube gets ~8 of 2048 points
         np.testing.assert_allclose(obs["points"], ref_obs["points"])  # same geometry
         hue = obs["colors"][picked] / np.maximum(obs["colors"][picked].max(-1, keepdims=True),
@@ -145,8 +146,8 @@ def _assert_obs_change(task: str, name: str, ref_obs: dict, obs: dict, env) -> N
         assert seg_ids <= {int(s) for s in np.unique(ref_obs["segment"])}
     elif name == "unseen_size":
         assert pts > 1e-5 or col > 1e-5, task
-        picked_ref = (ref_obs["segment"] == 3 + env.tracked_object).sum()
-        picked = (obs["segment"] == 3 + env.tracked_object).sum()
+        picked_ref = (ref_obs["segment"] == OBJECT_SEGMENT_OFFSET + env.tracked_object).sum()
+        picked = (obs["segment"] == OBJECT_SEGMENT_OFFSET + env.tracked_object).sum()
         assert picked < picked_ref, (task, picked, picked_ref)  # a smaller object, fewer points
 
 

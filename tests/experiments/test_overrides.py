@@ -4,7 +4,8 @@ import argparse
 
 import pytest
 
-from experiments import bench_env, evaluate
+from experiments import evaluate
+from experiments.bench import env as bench_env
 from experiments.overrides import parse_override
 
 

@@ -93,8 +93,8 @@ def test_demos_train_crash_resume_load_and_evaluate(tmp_path):
 def test_adapter_builds_training_shaped_observations():
     import jax
 
+    from ppi_jax import observation, presets
     from ppi_jax import policy as policy_lib
-    from ppi_jax import presets
 
     env = make_toy_env(num_points=NUM_POINTS)
     state = env.reset(jax.random.PRNGKey(0))
@@ -102,9 +102,8 @@ def test_adapter_builds_training_shaped_observations():
     cfg.num_points, cfg.num_query = 32, 8
     segment = np.asarray(state.obs["segment"])
     points = np.asarray(state.obs["points"])
-    q = policy_adapter.query_points(state.obs["points"], state.obs["segment"], 3, 8,
-                                    jax.random.PRNGKey(1))  # fmt: skip
-    object_points = points[segment == 3]
+    q = observation.first_frame_queries(jax.random.PRNGKey(1), state.obs, env.tracked_object, 8)
+    object_points = points[observation.query_candidates(segment, env.tracked_object, xp=np)]
     for p in np.asarray(q):  # every query point is a point of the tracked object
         assert np.min(np.linalg.norm(object_points - p, axis=-1)) < 1e-7
     assert len({tuple(p) for p in np.asarray(q).round(6)}) == 8  # distinct (12 available)

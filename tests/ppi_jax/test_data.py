@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zarr
 
-from ppi_jax import data, labels, normalize, presets
+from ppi_jax import data, labels, normalize, observation, presets
 
 T_EP = 16  # frames per synthetic episode
 N_PTS = 48  # stored points per frame
@@ -176,7 +176,7 @@ def test_pointflow_follows_the_rigid_object(store_path, dataset):
         q = dataset.query_points[e]
         dist = np.linalg.norm(q - pose[sl.start, :3], axis=-1)
         np.testing.assert_allclose(dist, 0.05, atol=1e-5)  # on the sphere of radius 0.05
-        frame0 = d["points"][sl.start][d["segment"][sl.start] == 3]
+        frame0 = d["points"][sl.start][d["segment"][sl.start] == observation.object_segment_id(0)]
         assert all(np.min(np.linalg.norm(frame0 - p, axis=-1)) < 1e-6 for p in q)
         local = labels.object_points_in_object_frame(
             d["points"][sl.start], d["segment"][sl.start], pose[sl.start], 3, 8,

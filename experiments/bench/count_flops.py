@@ -4,7 +4,7 @@ Compiles the policy loss and its gradient for a preset (random weights, the shap
 ``policy.example_batch``) on the current backend and prints GFLOP per sample, so a
 measured samples/s converts to achieved FLOP/s::
 
-    python -m experiments.count_flops --preset paper --batch 2 --out flops.json
+    python -m experiments.bench.count_flops --preset paper --batch 2 --out flops.json
 
 The count is XLA's estimate of the optimised program (one random diffusion step per
 sample, as in training); it does not depend on the dtype.
@@ -13,10 +13,10 @@ sample, as in training); it does not depend on the dtype.
 from __future__ import annotations
 
 import argparse
-import json
 
 import jax
 
+from experiments.bench import common
 from ppi_jax import policy as policy_lib
 from ppi_jax import presets
 
@@ -41,21 +41,24 @@ def gflop_per_sample(preset: str, batch: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.bench.count_flops", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument("--preset", default="cpu", choices=sorted(presets.PRESETS))
     parser.add_argument("--batch", type=int, default=2, help="batch of the compiled program")
     parser.add_argument("--out", default="", help="also write the result as JSON")
     args = parser.parse_args(argv)
     if args.batch < 1:
         raise ValueError(f"--batch must be >= 1, got {args.batch}")
-    result = {"preset": args.preset, "batch": args.batch, "backend": jax.default_backend()}
+    env = common.environment()
+    result = {"preset": args.preset, "batch": args.batch, "backend": env["backend"],
+              "environment": env}  # fmt: skip
     result.update({f"{k}_gflop_per_sample": v for k, v in
                    gflop_per_sample(args.preset, args.batch).items()})  # fmt: skip
     print(f"{args.preset}: {result['loss_gflop_per_sample']:.2f} GFLOP per sample forward, "
           f"{result['grad_gflop_per_sample']:.2f} forward + backward")  # fmt: skip
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=2)
+        common.write_json(args.out, result)
     return 0
 
 

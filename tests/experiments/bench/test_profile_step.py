@@ -1,4 +1,4 @@
-"""profile_step's trace bookkeeping: interval union, HLO source lines, summaries."""
+"""experiments.bench.profile_step: interval union, HLO source lines, summaries."""
 
 import inspect
 
@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments import profile_step as ps
+from experiments.bench import profile_step as ps
 
 
 def _sine_then_double(x):
@@ -55,22 +55,6 @@ def test_summarise_sums_by_source_and_op():
     assert "| a.py:3 mul | 0.020 | 40.0 % | 1.0 |" in ps.format_summary(
         dict(s, label="x", wall_ms_per_call=1.0, compile_s=1.0, matched=1.0)
     )
-
-
-def test_overrides_parse_json_and_reject_unknown_keys():
-    from ppi_jax import presets
-
-    cfg = presets.model_config("cpu")
-    ps.apply_overrides(cfg, ["layer_scan_unroll=0", "mlp_activation=relu"])
-    assert cfg.layer_scan_unroll == 0 and cfg.mlp_activation == "relu"
-    with pytest.raises(SystemExit, match="KEY=VALUE"):
-        ps.apply_overrides(cfg, ["no_such_key=1"])
-    ps.apply_overrides(cfg, ["diffusion.sample_unroll=0"])  # nested field
-    assert cfg.diffusion.sample_unroll == 0
-    with pytest.raises(SystemExit, match="sample_unroll"):  # lists the nested keys
-        ps.apply_overrides(cfg, ["diffusion.no_such_key=1"])
-    with pytest.raises(SystemExit, match="KEY=VALUE"):
-        ps.apply_overrides(cfg, ["width.x=1"])
 
 
 def test_env_entries_are_checked_before_any_work():

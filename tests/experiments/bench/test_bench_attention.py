@@ -1,4 +1,4 @@
-"""bench_attention's list of attention calls must be the model's own, and its CLI must run."""
+"""experiments.bench.attention: its attention calls are the model's own; its CLI runs."""
 
 import collections
 import json
@@ -7,7 +7,7 @@ import jax
 import jax.extend.core
 import pytest
 
-from experiments import bench_attention
+from experiments.bench import attention as bench_attention
 from ppi_jax import policy as policy_lib
 from ppi_jax import presets
 

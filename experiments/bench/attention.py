@@ -1,7 +1,7 @@
 """The attention products of one training step, each alone: how fast can they be?
 
-    python -m experiments.bench_attention --preset paper --batch 64 --implementation cudnn
-    python -m experiments.bench_attention --preset cpu --batch 2      # CPU smoke run
+    python -m experiments.bench.attention --preset paper --batch 64 --implementation cudnn
+    python -m experiments.bench.attention --preset cpu --batch 2      # CPU smoke run
 
 The attention product (``softmax(q k^T) v``, without the projections) is about
 half of the ``paper`` preset's training FLOPs. This lists every distinct
@@ -20,12 +20,12 @@ Prints a table, writes JSON. A benchmark, not a test.
 from __future__ import annotations
 
 import argparse
-import json
+import statistics
 
 import jax
 import jax.numpy as jnp
 
-from experiments.bench_pointnet_ops import timed
+from experiments.bench import common
 from ppi_jax import presets
 
 
@@ -84,8 +84,10 @@ def bench_call(call, batch, heads, head_dim, dtype, implementation, repeats) -> 
     grad = jax.jit(
         jax.grad(lambda q, k, v: jnp.sum(attend(q, k, v).astype(jnp.float32) ** 2), (0, 1, 2))
     )
-    fwd_ms = timed(fwd, q, k, v, repeats=repeats)
-    step_ms = timed(grad, q, k, v, repeats=repeats)
+    fwd_ms, step_ms = (
+        1e3 * statistics.median(common.time_calls(fn, q, k, v, repeats=repeats, warmup=1))
+        for fn in (fwd, grad)
+    )
     flops_fwd = 4.0 * batch * heads * call["lq"] * call["lk"] * head_dim
     return dict(
         call,
@@ -105,7 +107,9 @@ HEADER = (
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.bench.attention", description=__doc__.split("\n\n")[0]
+    )
     ap.add_argument("--preset", default="paper", choices=presets.PRESETS)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--dtype", default="bfloat16", choices=("bfloat16", "float32"))
@@ -118,18 +122,18 @@ def main(argv=None):
     cfg = presets.model_config(args.preset)
     heads, head_dim = cfg.num_heads, cfg.width // cfg.num_heads
     dtype = jnp.dtype(args.dtype)
-    dev = jax.devices()[0]
-    print(f"# {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
-          f"{args.preset}: {heads} heads of {head_dim}, batch {args.batch}, {args.dtype}, "
+    env = common.environment()
+    print(f"{common.environment_line(env)}; {args.preset}: {heads} heads of {head_dim}, "
+          f"batch {args.batch}, {args.dtype}, "
           f"implementation {args.implementation or 'default'}")  # fmt: skip
     rows = []
-    print(" | ".join(HEADER))
+    print(common.markdown_table(HEADER))
     for call in attention_calls(cfg):
         row = bench_call(
             call, args.batch, heads, head_dim, dtype, args.implementation, args.repeats
         )
         rows.append(row)
-        print(" | ".join(str(row[h]) for h in HEADER), flush=True)
+        print(common.markdown_row(row[h] for h in HEADER), flush=True)
     total = sum(r["step_fwd_bwd_ms"] for r in rows)
     summary = dict(
         attention_ms_per_step=round(total, 2),
@@ -137,19 +141,11 @@ def main(argv=None):
     )
     print(f"# attention alone, forward + backward of one train step: {total:.1f} ms "
           f"-> at most {summary['samples_per_s_bound']} samples/s if nothing else ran")  # fmt: skip
-    with open(args.out, "w") as f:
-        json.dump(
-            dict(
-                device=dev.device_kind,
-                backend=jax.default_backend(),
-                jax=jax.__version__,
-                args=vars(args),
-                rows=rows,
-                summary=summary,
-            ),
-            f,
-            indent=1,
-        )
+    common.write_json(
+        args.out,
+        dict(device=env["device"], backend=env["backend"], jax=env["jax"], environment=env,
+             args=vars(args), rows=rows, summary=summary),
+    )  # fmt: skip
     print(f"# wrote {args.out}")
     return rows, summary
 

@@ -14,24 +14,20 @@ arguments and does almost nothing: the fixed cost of one call (argument
 handling, launch, synchronisation) inside ``latency_ms``.
 
 Usage:
-  python -m experiments.bench_inference                      # CPU defaults
-  python -m experiments.bench_inference --cases all --out bench_inference_gpu.json
+  python -m experiments.bench.inference                      # CPU defaults
+  python -m experiments.bench.inference --cases all --out bench_inference_gpu.json
 Prints a table and writes JSON.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
-import time
 
 import jax
 import numpy as np
 
-from experiments.profile_step import add_override_flag, apply_overrides
+from experiments.bench import common
 from ppi_jax import policy as policy_lib
 from ppi_jax import presets
 
@@ -52,23 +48,18 @@ def _noop(params, obs, key):
     return obs["proprio"][0, 0, 0] + 1.0
 
 
-def time_calls(compiled, params, obs, keys, budget_s: float = 60.0) -> list[float]:
-    """Seconds of ``compiled(params, obs, key)`` to ``block_until_ready``, one per key
-    (stops early once ``budget_s`` is spent, so slow cases stay bounded)."""
-    times = []
-    for key in keys:
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(params, obs, key))
-        times.append(time.perf_counter() - t0)
-        if sum(times) > budget_s:
-            break
-    return times
+def time_per_key(compiled, params, obs, keys) -> list[float]:
+    """Seconds of ``compiled(params, obs, key)``, one call per key (at most 60 s of calls)."""
+    key_of_call = iter(keys)
+    return common.time_calls(
+        lambda: compiled(params, obs, next(key_of_call)), repeats=len(keys), budget_s=60.0
+    )
 
 
 def bench_case(name, batches, repeats, dtype, fps="auto", overrides=()):
     preset, sampler, steps, default_batches = CASES[name]
     cfg = presets.model_config(preset)
-    apply_overrides(cfg, overrides)
+    common.apply_overrides(cfg, overrides)
     cfg.dtype = dtype
     if dtype == "bfloat16" and jax.default_backend() == "gpu":
         cfg.attention_implementation = "cudnn"
@@ -83,16 +74,14 @@ def bench_case(name, batches, repeats, dtype, fps="auto", overrides=()):
             params = jax.jit(pol.init)(jax.random.PRNGKey(0), obs)
             n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
         fn = jax.jit(lambda p, o, k: pol.sample(p, o, k, sampler=sampler, steps=steps))  # noqa: B023
-        t0 = time.perf_counter()
-        compiled = fn.lower(params, obs, jax.random.PRNGKey(2)).compile()
-        compile_s = time.perf_counter() - t0
+        compiled, compile_s = common.aot_compile(fn, params, obs, jax.random.PRNGKey(2))
         jax.block_until_ready(compiled(params, obs, jax.random.PRNGKey(3)))  # warm-up
         # Keys made before timing: an eager PRNGKey is a dispatch of its own.
         keys = jax.block_until_ready([jax.random.PRNGKey(10 + r) for r in range(repeats)])
-        times = time_calls(compiled, params, obs, keys)
-        noop = jax.jit(_noop, keep_unused=True).lower(params, obs, keys[0]).compile()
+        times = time_per_key(compiled, params, obs, keys)
+        noop, _ = common.aot_compile(jax.jit(_noop, keep_unused=True), params, obs, keys[0])
         jax.block_until_ready(noop(params, obs, keys[0]))
-        overhead = statistics.median(time_calls(noop, params, obs, keys))
+        overhead = statistics.median(time_per_key(noop, params, obs, keys))
         med = statistics.median(times)
         rows.append(
             dict(
@@ -110,7 +99,7 @@ def bench_case(name, batches, repeats, dtype, fps="auto", overrides=()):
                 repeats=len(times),
             )
         )
-        print(_fmt(rows[-1]), flush=True)
+        print(common.markdown_row(rows[-1][h] for h in HEADER), flush=True)
     return rows
 
 
@@ -120,12 +109,10 @@ HEADER = (
 )  # fmt: skip
 
 
-def _fmt(row):
-    return " | ".join(str(row[h]) for h in HEADER)
-
-
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.bench.inference", description=__doc__.splitlines()[0]
+    )
     ap.add_argument(
         "--cases", default=None, help="comma list, or 'all' (default: CPU-sized set on CPU)"
     )
@@ -138,7 +125,7 @@ def main(argv=None):
         choices=["xla", "pallas", "auto"],
         help="farthest point sampling implementation (model.fps_implementation)",
     )
-    add_override_flag(ap)
+    common.add_override_flag(ap)
     ap.add_argument("--out", default="bench_inference.json")
     args = ap.parse_args(argv)
     backend = jax.default_backend()
@@ -155,28 +142,19 @@ def main(argv=None):
     if unknown:
         raise SystemExit(f"unknown cases {unknown}; valid: {list(CASES)}")
     batches = tuple(int(b) for b in args.batches.split(",")) if args.batches else None
-    device = jax.devices()[0]
-    machine = f"{device.device_kind} ({backend}), {platform.processor() or platform.machine()}"
-    print(
-        f"# machine: {machine}; jax {jax.__version__}; dtype {args.dtype}; fps {args.fps}; "
-        f"overrides {args.set}; XLA_FLAGS {os.environ.get('XLA_FLAGS', '')!r}"
-    )
-    print(" | ".join(HEADER))
+    env = common.environment()
+    machine = f"{env['device']} ({env['backend']}), {env['processor']}"
+    print(f"{common.environment_line(env)}; dtype {args.dtype}; fps {args.fps}; "
+          f"overrides {args.set}")  # fmt: skip
+    print(common.markdown_table(HEADER))
     rows = []
     for c in cases:
         rows += bench_case(
             c, batches or per_case.get(c), args.repeats, args.dtype, args.fps, args.set
         )
-    result = dict(
-        machine=machine,
-        jax=jax.__version__,
-        dtype=args.dtype,
-        overrides=args.set,
-        xla_flags=os.environ.get("XLA_FLAGS", ""),
-        rows=rows,
-    )
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=2)
+    result = dict(machine=machine, jax=env["jax"], dtype=args.dtype, overrides=args.set,
+                  xla_flags=env["xla_flags"], environment=env, rows=rows)  # fmt: skip
+    common.write_json(args.out, result)
     print(f"# wrote {args.out}")
     return result
 

@@ -1,8 +1,8 @@
-"""bench_inference: one tiny case end to end (table row, JSON, the per-call overhead)."""
+"""experiments.bench.inference: one tiny case end to end (table row, JSON, call overhead)."""
 
 import json
 
-from experiments import bench_inference
+from experiments.bench import inference as bench_inference
 
 
 def test_cpu_case_writes_rows_whose_overhead_is_below_the_latency(tmp_path):

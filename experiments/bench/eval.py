@@ -1,9 +1,9 @@
 """Closed-loop evaluation throughput (episodes per minute) of PPI policies on one envs_mjx task.
 
-    python -m experiments.bench_eval                                   # paper + simple (GPU)
-    python -m experiments.bench_eval --presets paper --batch_size 128 --num_episodes 1024 \\
-        --dtype bfloat16 --attention cudnn --out bench_eval_h100.json  # the issue's target run
-    python -m experiments.bench_eval --presets cpu,simple --batch_size 4 --num_episodes 8  # CPU
+    python -m experiments.bench.eval                                   # paper + simple (GPU)
+    python -m experiments.bench.eval --presets paper --batch_size 128 --num_episodes 1024 \\
+        --dtype bfloat16 --attention cudnn --out bench_eval_h100.json  # the target run
+    python -m experiments.bench.eval --presets cpu,simple --batch_size 4 --num_episodes 8  # CPU
 
 Per preset (name: sampler, denoising steps, env steps per policy call):
 
@@ -26,7 +26,7 @@ ground-truth log and the host-side scoring included. One batch is run first to
 compile; its time minus a steady batch's is the compile time (XLA's own compile
 time, from ``jax.monitoring``, is reported beside it). The wall time of the
 ``--num_episodes`` episodes after that gives episodes/minute and the extrapolated
-minutes for 1,000 episodes (the issue's target: 1,000 episodes of one task with
+minutes for 1,000 episodes (the target: 1,000 episodes of one task with
 the paper preset in under 10 minutes on one H100).
 
 Shares of the time are NOT measured inside the rollout (it is one fused program);
@@ -58,21 +58,18 @@ A benchmark, not a test.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
-import platform
 import statistics
 import sys
-import time
 from collections.abc import Callable
 
 import jax
 import numpy as np
 
 from experiments import evaluate, policy_adapter
+from experiments.bench import common
 from experiments.configs import ppi as ppi_configs
-from ppi_jax import normalize
+from ppi_jax import normalize, observation
 from ppi_jax import policy as policy_lib
 
 # preset: (sampler, denoising steps, env steps executed per policy call)
@@ -81,31 +78,8 @@ PRESETS = {
     "simple": ("ddim", 5, 10),
     "cpu": ("ddim", 10, 10),
 }
-TARGET_EPISODES, TARGET_MINUTES = 1000, 10.0  # the issue's target, paper preset, one H100
+TARGET_EPISODES, TARGET_MINUTES = 1000, 10.0  # paper preset, one H100
 CPU_BATCH, ACCELERATOR_BATCH = evaluate.DEFAULT_BATCH_SIZE, 64
-
-
-def default_task() -> str:
-    from envs_mjx import registry
-
-    return "lift_tray" if "lift_tray" in registry.ALL_TASKS else "lift_ball"
-
-
-def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
-    """AOT-compiles ``jax.jit(fn)`` for ``args``; returns (compiled, seconds)."""
-    start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    return compiled, time.perf_counter() - start
-
-
-def timed_median(run: Callable[[], object], repeats: int) -> float:
-    """Median wall time (s) of ``repeats`` calls of ``run`` (already compiled)."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(run())
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 class XlaCompileClock:
@@ -192,7 +166,7 @@ def fitted_normalizer(cfg, states, crop) -> normalize.Normalizer:
     points = np.asarray(states.obs["points"]).reshape(-1, 3)
     colors = np.asarray(policy_adapter.quantise_colors(states.obs["colors"])).reshape(-1, 3)
     if crop is not None:
-        keep = np.all((points >= np.asarray(crop[0])) & (points <= np.asarray(crop[1])), axis=-1)
+        keep = observation.crop_mask(points, crop, xp=np)
         if keep.any():
             points, colors = points[keep], colors[keep]
     hands = np.asarray(states.obs["proprio"])[..., :3].reshape(-1, 3)
@@ -225,9 +199,9 @@ def compile_env_components(env, states) -> dict:
     check_render_matches(render, states)
     keys = jax.random.split(jax.random.PRNGKey(0), int(states.reward.shape[0]))
     return {
-        "physics": compile_timed(jax.vmap(physics), states.data),
-        "rendering": compile_timed(jax.vmap(render), states.data, keys),
-        "env_step": compile_timed(jax.vmap(env.step), states, states.obs["proprio"]),
+        "physics": common.aot_compile(jax.jit(jax.vmap(physics)), states.data),
+        "rendering": common.aot_compile(jax.jit(jax.vmap(render)), states.data, keys),
+        "env_step": common.aot_compile(jax.jit(jax.vmap(env.step)), states, states.obs["proprio"]),
     }
 
 
@@ -249,7 +223,8 @@ def time_components(
     )
     hold = states.obs["proprio"]  # (B, 2, 8): hands stay where they are
     act = jax.vmap(rollout_policy.act, in_axes=(None, 0, 0, 0))
-    compiled = {**compiled_env, "policy": compile_timed(act, params, states, carries, act_keys[0])}
+    policy = common.aot_compile(jax.jit(act), params, states, carries, act_keys[0])
+    compiled = {**compiled_env, "policy": policy}
     step_physics, step_render, step_policy, step_env = (
         compiled[name][0] for name in ("physics", "rendering", "policy", "env_step")
     )
@@ -279,9 +254,8 @@ def time_components(
         ("policy", run_policy, counts["policy_calls"]),
         ("env_step", run_env, counts["env_steps"]),
     ):
-        jax.block_until_ready(run())  # warm-up
-        out[name] = {"seconds": timed_median(run, repeats), "calls": calls,
-                     "compile_s": compiled[name][1]}  # fmt: skip
+        seconds = statistics.median(common.time_calls(run, repeats=repeats, warmup=1))
+        out[name] = {"seconds": seconds, "calls": calls, "compile_s": compiled[name][1]}
     return out
 
 
@@ -297,11 +271,8 @@ def bench_preset(preset: str, args, envs: dict) -> dict:
     # compiled components (their compile times are reported again in each row).
     env_key = (args.task, int(config.demos.num_points), config.data.path, batch)
     if env_key not in envs:
-        from envs_mjx.rollout import episode_keys
-
         env = evaluate.make_env(args.task, run_config=config)
-        keys = episode_keys(jax.random.PRNGKey(args.seed), batch)
-        states = jax.block_until_ready(jax.jit(jax.vmap(env.reset))(keys))
+        states = common.reset_states(env, jax.random.PRNGKey(args.seed), batch)
         envs[env_key] = (env, states, compile_env_components(env, states))
     env, states, compiled_env = envs[env_key]
     max_steps = args.max_steps or int(env.max_episode_steps)
@@ -379,31 +350,16 @@ def bench_preset(preset: str, args, envs: dict) -> dict:
 
 
 # ------------------------------------------------------------------------ reports
-def environment() -> dict:
-    import mujoco
-
-    device = jax.devices()[0]
-    return {
-        "backend": jax.default_backend(),
-        "device": getattr(device, "device_kind", str(device)),
-        "num_devices": jax.local_device_count(),
-        "cpu_count": os.cpu_count(),
-        "machine": platform.machine(),
-        "jax": jax.__version__,
-        "mujoco": mujoco.__version__,
-        "python": platform.python_version(),
-    }
-
-
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}%"
 
 
 def format_table(rows: list[dict]) -> str:
+    """One aligned text row per preset: throughput and the component shares."""
     header = ("preset", "sampler", "batch", "episodes", "steps", "compile s", "wall s",
               "episodes/min", "min/1000 ep", "physics", "render", "policy", "env logic",
               "sum/e2e")  # fmt: skip
-    lines = [header]
+    lines = []
     for r in rows:
         c = r["components"]
         lines.append((
@@ -414,10 +370,7 @@ def format_table(rows: list[dict]) -> str:
             _pct(c["rendering"]["share"]), _pct(c["policy"]["share"]),
             _pct(r["env_logic_s"] / r["batch_s"]), f"{r['components_over_end_to_end']:.2f}",
         ))  # fmt: skip
-    widths = [max(len(row[i]) for row in lines) for i in range(len(header))]
-    out = ["  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)) for row in lines]
-    out.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(out)
+    return common.text_table(header, lines)
 
 
 def format_components(r: dict) -> str:
@@ -479,7 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
-    args.task = args.task or default_task()
+    args.task = args.task or common.default_task()
     presets = (args.presets or ("cpu,simple" if on_cpu else "paper,simple")).split(",")
     presets = [p.strip() for p in presets if p.strip()]
     unknown = [p for p in presets if p not in PRESETS]
@@ -495,11 +448,9 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"--{name} must be >= 1, got {value}")
     if args.attention == "cudnn" and args.dtype != "bfloat16":
         raise SystemExit("--attention cudnn needs --dtype bfloat16")
-    env_info = environment()
-    print(f"# {env_info['device']} x{env_info['num_devices']} ({env_info['backend']}), "
-          f"{env_info['cpu_count']} CPU cores, jax {env_info['jax']}, mujoco "
-          f"{env_info['mujoco']}; task {args.task}, {args.dtype}, {args.attention} attention",
-          flush=True)  # fmt: skip
+    env_info = common.environment()
+    print(f"{common.environment_line(env_info)}; task {args.task}, {args.dtype}, "
+          f"{args.attention} attention", flush=True)  # fmt: skip
     rows, envs = [], {}
     for preset in presets:
         rows.append(bench_preset(preset, args, envs))
@@ -511,8 +462,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(target_line(r, env_info))
     results = {"environment": env_info, "args": vars(args), "rows": rows}
-    with open(args.out, "w") as f:
-        json.dump(results, f, indent=2)
+    common.write_json(args.out, results)
     print(f"# wrote {args.out}")
     return 0
 

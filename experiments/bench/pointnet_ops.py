@@ -1,7 +1,7 @@
 """FPS, ball query and grouping of the paper's PointNet++ levels, each alone, at training batch.
 
-    python -m experiments.bench_pointnet_ops --batch 4          # CPU (small)
-    python -m experiments.bench_pointnet_ops --batch 64         # an H100
+    python -m experiments.bench.pointnet_ops --batch 4          # CPU (small)
+    python -m experiments.bench.pointnet_ops --batch 64         # an H100
 
 Times (median of ``--repeats`` after a warm-up) of each jitted op alone on
 random clouds of the paper preset's sizes (6144 points -> 3072 centroids,
@@ -19,13 +19,12 @@ A benchmark, not a test.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 
+from experiments.bench import common
 from ppi_jax import pointcloud
 
 # (points, centroids, radius, neighbours, channels gathered per neighbour: the level's mlp[0])
@@ -45,17 +44,6 @@ def ball_query_top_k(xyz, centers, center_idx, radius, nsample):
     center = center_idx[..., None].astype(jnp.int32)
     rest = jnp.where(jnp.arange(nsample - 1) < count[..., None], top, center)
     return jnp.concatenate([center, rest], axis=-1)
-
-
-def timed(fn, *args, repeats: int) -> float:
-    """Median milliseconds of ``fn(*args)`` after one compile-and-warm-up call."""
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def gather_grad(gather):
@@ -94,20 +82,42 @@ def bench_level(batch, n, m, radius, k, channels, repeats, fps_impl, chunk, top_
     scale = float(jnp.max(jnp.abs(g32.astype(jnp.float32))))
     if float(jnp.max(jnp.abs(g16.astype(jnp.float32) - g32.astype(jnp.float32)))) > 0.05 * scale:
         raise AssertionError("bfloat16 and float32 scatter-adds disagree")
-    return {
-        "batch": batch, "points": n, "centroids": m, "nsample": k, "chunk": chunk,
-        "channels": channels,
-        "fps_ms": timed(fps, xyz, repeats=repeats),
-        "ball_query_ms": timed(bq, xyz, centers, idx, repeats=repeats),
-        "ball_query_top_k_ms": timed(old, xyz, centers, idx, repeats=repeats) if top_k else None,
-        "gather_128_ms": timed(group, feats, nbr, repeats=repeats),
-        "gather_grad_bf16_ms": timed(grads["bf16"], f_c, nbr, ct, repeats=repeats),
-        "gather_grad_f32_ms": timed(grads["f32"], f_c, nbr, ct, repeats=repeats),
-    }  # fmt: skip
+    calls = {
+        "fps_ms": (fps, xyz),
+        "ball_query_ms": (bq, xyz, centers, idx),
+        "ball_query_top_k_ms": (old, xyz, centers, idx) if top_k else None,
+        "gather_128_ms": (group, feats, nbr),
+        "gather_grad_bf16_ms": (grads["bf16"], f_c, nbr, ct),
+        "gather_grad_f32_ms": (grads["f32"], f_c, nbr, ct),
+    }
+    row = {"batch": batch, "points": n, "centroids": m, "nsample": k, "chunk": chunk,
+           "channels": channels}  # fmt: skip
+    for name, call in calls.items():  # median ms after one compile-and-warm-up call
+        times = None if call is None else common.time_calls(*call, repeats=repeats, warmup=1)
+        row[name] = None if times is None else 1e3 * statistics.median(times)
+    return row
+
+
+HEADER = (
+    "points -> centroids", "k", "chunk", "fps ms", "ball query ms", "top_k version ms",
+    "gather (128 ch) ms", "gather grad, C ch, bf16 ms", "f32 ms",
+)  # fmt: skip
+
+
+def table_cells(r: dict) -> tuple[str, ...]:
+    """The `HEADER` cells of one :func:`bench_level` row."""
+    top = "-" if r["ball_query_top_k_ms"] is None else f"{r['ball_query_top_k_ms']:.2f}"
+    return (
+        f"{r['points']} -> {r['centroids']}", str(r["nsample"]), str(r["chunk"] or "-"),
+        f"{r['fps_ms']:.2f}", f"{r['ball_query_ms']:.2f}", top, f"{r['gather_128_ms']:.2f}",
+        f"{r['channels']}: {r['gather_grad_bf16_ms']:.2f}", f"{r['gather_grad_f32_ms']:.2f}",
+    )  # fmt: skip
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.bench.pointnet_ops", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--fps", default="auto", choices=["xla", "pallas", "auto"])
@@ -119,11 +129,9 @@ def main(argv=None):
     if fps_impl == "auto":
         fps_impl = "pallas" if jax.default_backend() == "gpu" else "xla"
     rows = []
-    print(f"# {jax.devices()[0].device_kind}, jax {jax.__version__}, fps {fps_impl}")
-    print(
-        "points -> centroids | k | chunk | fps ms | ball query ms | top_k version ms "
-        "| gather (128 ch) ms | gather grad, C ch, bf16 ms | f32 ms"
-    )
+    env = common.environment()
+    print(f"{common.environment_line(env)}; fps {fps_impl}")
+    print(common.markdown_table(HEADER))
     for n, m, radius, k, channels in LEVELS:
         for chunk in (int(c) for c in args.chunks.split(",")):
             r = bench_level(
@@ -131,13 +139,8 @@ def main(argv=None):
                 top_k=not args.no_top_k,
             )  # fmt: skip
             rows.append(r)
-            top = "-" if r["ball_query_top_k_ms"] is None else f"{r['ball_query_top_k_ms']:.2f}"
-            print(f"{n} -> {m} | {k} | {chunk or '-'} | {r['fps_ms']:.2f} | "
-                  f"{r['ball_query_ms']:.2f} | {top} | {r['gather_128_ms']:.2f} | "
-                  f"{channels}: {r['gather_grad_bf16_ms']:.2f} | {r['gather_grad_f32_ms']:.2f}",
-                  flush=True)  # fmt: skip
-    with open(args.out, "w") as f:
-        json.dump({"device": jax.devices()[0].device_kind, "rows": rows}, f, indent=2)
+            print(common.markdown_row(table_cells(r)), flush=True)
+    common.write_json(args.out, {"device": env["device"], "environment": env, "rows": rows})
     return rows
 
 

@@ -7,9 +7,9 @@ paper's two levels (or those ``--levels`` names) at several ``unroll`` values of
 the XLA loop and, with ``--pallas`` (GPU), the one-kernel Pallas version (`ppi_jax.fps_pallas`),
 checks that every variant gives the same indices, prints a table and writes JSON.
 
-    python -m experiments.bench_fps                       # CPU
-    python -m experiments.bench_fps --unrolls 1,8,32 --batches 1,64 --pallas --out gpu.json
-    python -m experiments.bench_fps --unrolls 8 --pallas \
+    python -m experiments.bench.fps                       # CPU
+    python -m experiments.bench.fps --unrolls 1,8,32 --batches 1,64 --pallas --out gpu.json
+    python -m experiments.bench.fps --unrolls 8 --pallas \
         --pallas_configs 4:select,8:select,16:select,8:scalar,16:scalar,32:scalar   # GPU
 
 ``--pallas_configs`` lists kernel settings ``WARPS:STORE`` (Triton warps per
@@ -20,15 +20,13 @@ fails to compile is reported as such and the others still run.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.bench import common
 from ppi_jax import pointcloud, presets
 
 
@@ -55,18 +53,6 @@ def parse_levels(text: str) -> list[tuple[int, int]]:
             )
         levels.append((int(n), int(m)))
     return levels
-
-
-def time_call(fn, *args, repeats: int) -> tuple[float, float, object]:
-    start = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    compile_s = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - start)
-    return compile_s, statistics.median(times), out
 
 
 def parse_pallas_configs(text: str) -> list[tuple[int, str]]:
@@ -102,7 +88,9 @@ def fps_fn(impl: str, m: int, **kw):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.bench.fps", description=__doc__.split("\n\n")[0]
+    )
     ap.add_argument("--unrolls", default="1,8,32")
     ap.add_argument("--batches", default="1")
     ap.add_argument("--repeats", type=int, default=10)
@@ -124,13 +112,12 @@ def main(argv=None) -> int:
     batches = [int(b) for b in args.batches.split(",")]
     pallas_configs = parse_pallas_configs(args.pallas_configs) if args.pallas else []
     levels = parse_levels(args.levels)
-    device = jax.devices()[0]
-    machine = (
-        f"{getattr(device, 'device_kind', device)} ({jax.default_backend()}), jax {jax.__version__}"
-    )
+    env = common.environment()
+    machine = f"{env['device']} ({env['backend']}), jax {env['jax']}"
     rows = []
-    print(f"# {machine}, {platform.machine()}")
-    print("batch | points -> centroids | variant | compile_s | latency_ms")
+    print(common.environment_line(env))
+    print(common.markdown_table(("batch", "points -> centroids", "variant", "compile_s",
+                                 "latency_ms")))  # fmt: skip
     for b in batches:
         for n, m in levels:
             xyz = jax.random.uniform(jax.random.PRNGKey(0), (b, n, 3))
@@ -144,14 +131,16 @@ def main(argv=None) -> int:
                     if impl == "xla"
                     else f"pallas kernel, {kw['num_warps']} warps, {kw['store']} store"
                 )
-                try:
-                    compile_s, seconds, out = time_call(fn, xyz, repeats=args.repeats)
+                try:  # the first call compiles
+                    (compile_s,) = common.time_calls(fn, xyz, repeats=1)
                 except Exception as e:  # a kernel setting Triton rejects: report, go on
-                    print(f"{b} | {n} -> {m} | {label} | failed: {str(e).splitlines()[0][:200]}")
+                    failed = f"failed: {str(e).splitlines()[0][:200]}"
+                    print(common.markdown_row((b, f"{n} -> {m}", label, failed)))
                     rows.append(dict(batch=b, points=n, centroids=m, implementation=impl, **kw,
                                      error=str(e)[:2000]))  # fmt: skip
                     continue
-                out = np.asarray(out)
+                seconds = statistics.median(common.time_calls(fn, xyz, repeats=args.repeats))
+                out = np.asarray(fn(xyz))
                 if reference is None:
                     reference = out
                 elif not np.array_equal(out, reference):
@@ -159,10 +148,9 @@ def main(argv=None) -> int:
                 row = dict(batch=b, points=n, centroids=m, implementation=impl, **kw,
                            compile_s=compile_s, latency_ms=1e3 * seconds)  # fmt: skip
                 rows.append(row)
-                print(f"{b} | {n} -> {m} | {label} | {compile_s:.2f} | {1e3 * seconds:.3f}",
-                      flush=True)  # fmt: skip
-    with open(args.out, "w") as f:
-        json.dump({"machine": machine, "rows": rows}, f, indent=2)
+                cells = (b, f"{n} -> {m}", label, f"{compile_s:.2f}", f"{1e3 * seconds:.3f}")
+                print(common.markdown_row(cells), flush=True)
+    common.write_json(args.out, {"machine": machine, "environment": env, "rows": rows})
     return 0
 
 

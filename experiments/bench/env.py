@@ -1,7 +1,7 @@
 """Throughput of an envs_mjx task scene: MJX physics, control steps with point clouds, C MuJoCo.
 
-    python -m experiments.bench_env --task lift_ball --out bench_env.json
-    python -m experiments.bench_env --task lift_tray --batches 1024,4096   # on a GPU
+    python -m experiments.bench.env --task lift_ball --out bench_env.json
+    python -m experiments.bench.env --task lift_tray --batches 1024,4096   # on a GPU
 
 Per batch size B it measures, each compiled once and then timed as the median of
 ``--repeats`` runs (``jax.block_until_ready``):
@@ -27,23 +27,18 @@ from __future__ import annotations
 
 # ruff: noqa: I001  (envs_mjx first: its XLA flags, and mujoco.mjx imported quietly)
 import argparse
-import json
-import os
-import platform
 import statistics
 import sys
 import time
-from collections.abc import Callable
 
 import envs_mjx  # noqa: F401
 import jax
 import mujoco
 import mujoco.rollout
 import numpy as np
-from mujoco import mjx
 
 from envs_mjx import registry
-from envs_mjx.rollout import episode_keys
+from experiments.bench import common
 from experiments.overrides import parse_override
 
 # Controls held constant in the C rollouts: actuators, weld switches, mocap targets.
@@ -55,48 +50,12 @@ C_CONTROL_SPEC = (
 )
 
 
-def default_task() -> str:
-    return "lift_tray" if "lift_tray" in registry.ALL_TASKS else "lift_ball"
-
-
-def timed_median(run: Callable[[], object], repeats: int) -> float:
-    """Median wall time (s) of ``repeats`` calls of ``run`` (already warmed up)."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(run())
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
-def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
-    """AOT-compiles ``jax.jit(fn)`` for ``args``; returns (compiled, seconds)."""
-    start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    return compiled, time.perf_counter() - start
-
-
-def reset_states(env, batch: int, seed: int):
-    """(B,) batched reset states, computed once outside the timed regions."""
-    keys = episode_keys(jax.random.key(seed), batch)
-    return jax.block_until_ready(jax.jit(jax.vmap(env.reset))(keys))
-
-
-def physics_scan(model: mjx.Model, steps: int) -> Callable:
-    """``run(data) -> data``: ``steps`` steps of ``vmap(mjx.step)`` over a (B,) batch, a scan."""
-    batched_step = jax.vmap(mjx.step, in_axes=(None, 0))
-
-    def run(data):
-        return jax.lax.scan(lambda d, _: (batched_step(model, d), None), data, length=steps)[0]
-
-    return run
-
-
 def bench_physics(env, data, steps: int, repeats: int) -> dict:
     """MJX physics alone: scan of a vmapped ``mjx.step`` over ``steps`` steps."""
-    compiled, compile_s = compile_timed(physics_scan(env.mjx_model, steps), data)
+    physics = jax.jit(common.physics_scan(env.mjx_model, steps))
+    compiled, compile_s = common.aot_compile(physics, data)
     final = jax.block_until_ready(compiled(data))  # warm-up
-    seconds = timed_median(lambda: compiled(data), repeats)
+    seconds = statistics.median(common.time_calls(compiled, data, repeats=repeats))
     batch = int(data.qpos.shape[0])
     return {
         "compile_s": compile_s,
@@ -115,9 +74,10 @@ def bench_control(env, states, steps: int, repeats: int) -> dict:
         step = jax.vmap(env.step)
         return jax.lax.scan(lambda s, _: (step(s, actions), None), states, length=steps)[0]
 
-    compiled, compile_s = compile_timed(run, states, hold)
-    jax.block_until_ready(compiled(states, hold))  # warm-up
-    seconds = timed_median(lambda: compiled(states, hold), repeats)
+    compiled, compile_s = common.aot_compile(jax.jit(run), states, hold)
+    seconds = statistics.median(
+        common.time_calls(compiled, states, hold, repeats=repeats, warmup=1)
+    )
     batch = int(hold.shape[0])
     control_per_s = batch * steps / seconds
     return {
@@ -133,9 +93,10 @@ def bench_observe(env, states, repeats: int) -> dict:
     """The observation alone: ``vmap(env.observe)`` (cameras + point cloud) of a batch."""
     keys = jax.random.split(states.info["key"][0], states.data.qpos.shape[0])
     observe = jax.vmap(env.observe)
-    compiled, compile_s = compile_timed(observe, states.data, keys)
-    jax.block_until_ready(compiled(states.data, keys))  # warm-up
-    seconds = timed_median(lambda: compiled(states.data, keys), repeats)
+    compiled, compile_s = common.aot_compile(jax.jit(observe), states.data, keys)
+    seconds = statistics.median(
+        common.time_calls(compiled, states.data, keys, repeats=repeats, warmup=1)
+    )
     return {
         "compile_s": compile_s,
         "seconds": seconds,
@@ -177,7 +138,7 @@ def bench_c_mujoco(env, data, steps: int, repeats: int, threads: int) -> dict:
     state, _ = run()  # warm-up (thread pool, allocations)
     if not np.isfinite(state).all():
         raise FloatingPointError("C MuJoCo rollout diverged")
-    seconds = timed_median(run, repeats)
+    seconds = statistics.median(common.time_calls(run, repeats=repeats))
     return {
         "seconds": seconds,
         "steps": steps,
@@ -203,9 +164,10 @@ def run_benchmark(args: argparse.Namespace) -> dict:
     load_s = time.perf_counter() - start
     backend = jax.default_backend()
     run_c = args.c_threads > 0 and (backend == "cpu" or args.c_on_accelerator)
+    machine = common.environment()
     rows = []
     for batch in args.batches:
-        states = reset_states(env, batch, args.seed)
+        states = common.reset_states(env, jax.random.key(args.seed), batch)
         row = {"batch": batch}
         if "physics" in args.parts:
             row["physics"] = bench_physics(env, states.data, args.physics_steps, args.repeats)
@@ -229,15 +191,20 @@ def run_benchmark(args: argparse.Namespace) -> dict:
         if "physics" in row:
             row["physics"].pop("final_qpos")
         rows.append(row)
-        print_row(row, header=len(rows) == 1)
+        cells = table_cells(row)
+        if len(rows) == 1:
+            print(common.markdown_table(table_header(cells)))
+        print(common.markdown_row(cells), flush=True)
     return {
         "task": env.name,
+        # top-level machine keys (the layout of earlier files), then the shared record
         "backend": backend,
         "device": str(jax.devices()[0]),
-        "cpu_count": os.cpu_count(),
-        "machine": platform.machine(),
-        "jax_version": jax.__version__,
+        "cpu_count": machine["cpu_count"],
+        "machine": machine["machine"],
+        "jax_version": machine["jax"],
         "mujoco_version": mujoco.__version__,
+        "environment": machine,
         "num_points": int(env.config.num_points),
         "substeps": int(env.substeps),
         "physics_dt": float(env.mj_model.opt.timestep),
@@ -262,8 +229,13 @@ COLUMNS = (
 )
 
 
-def print_row(row: dict, header: bool) -> None:
-    """One line of the results table (the header before the first)."""
+def table_header(cells: tuple[str, ...]) -> list[str]:
+    """The names of `COLUMNS`, each right-aligned to the width of its cell."""
+    return [f"{name:>{len(c)}}" for (name, _), c in zip(COLUMNS, cells, strict=True)]
+
+
+def table_cells(row: dict) -> tuple[str, ...]:
+    """The results table's cells of one batch size (`COLUMNS`)."""
     c = row.get("c_mujoco")
 
     def part(name: str, key: str) -> float:
@@ -281,16 +253,7 @@ def print_row(row: dict, header: bool) -> None:
         part("control", "compile_s"),
         part("observe", "compile_s"),
     )
-    if header:
-        print(
-            " | ".join(
-                f"{name:>{len(fmt.format(v))}}"
-                for (name, fmt), v in zip(COLUMNS, values, strict=True)
-            )
-        )
-    print(
-        " | ".join(fmt.format(v) for (_, fmt), v in zip(COLUMNS, values, strict=True)), flush=True
-    )
+    return tuple(fmt.format(v) for (_, fmt), v in zip(COLUMNS, values, strict=True))
 
 
 PARTS = ("physics", "control", "observe")
@@ -316,7 +279,9 @@ def parse_batches(text: str) -> list[int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.bench.env", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument(
         "--task", default=None, help="default: lift_tray if registered, else lift_ball"
     )
@@ -345,17 +310,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    args.task = args.task or default_task()
+    args.task = args.task or common.default_task()
     if args.batches is None:
         args.batches = [1, 16, 64] if jax.default_backend() == "cpu" else [1, 64, 1024, 4096]
     for name in ("physics_steps", "control_steps", "repeats"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name} must be >= 1")
+    print(common.environment_line(common.environment()) + f"; task {args.task}", flush=True)
     results = run_benchmark(args)
-    results["args"] = {k: v for k, v in vars(args).items()}
-    with open(args.out, "w") as f:
-        json.dump(results, f, indent=2)
-    print(f"wrote {args.out}")
+    results["args"] = dict(vars(args))
+    common.write_json(args.out, results)
+    print(f"# wrote {args.out}")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""experiments.bench_eval: the report's fields and arithmetic, through ``main([...])``.
+"""experiments.bench.eval: the report's fields and arithmetic, through ``main([...])``.
 
 The fast test runs the ``cpu`` preset through the real harness (trainer config,
 policy adapter, ``evaluate.evaluate_policy``, component timings) on the pure-JAX
@@ -21,10 +21,11 @@ import sys
 import jax
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "envs_mjx"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "envs_mjx"))
 from test_rollout import make_toy_env  # noqa: E402
 
-from experiments import bench_eval, evaluate  # noqa: E402
+from experiments import evaluate  # noqa: E402
+from experiments.bench import eval as bench_eval  # noqa: E402
 
 REAL_PRESET_CONFIG = bench_eval.preset_config
 BATCH, EPISODES, MAX_STEPS = 2, 4, 12  # 2 batches; 2 policy calls, 20 executed steps
@@ -115,7 +116,7 @@ import sys
 sys.path[:0] = {paths!r}
 from test_bench_eval import use_toy_env
 use_toy_env()
-from experiments import bench_eval
+from experiments.bench import eval as bench_eval
 sys.exit(bench_eval.main(sys.argv[1:]))
 """
 
@@ -126,7 +127,7 @@ def test_main_cpu_preset_report(tmp_path):
     flags = ["--presets", "cpu", "--task", "lift_tray", "--batch_size", str(BATCH),
              "--num_episodes", str(EPISODES), "--out", str(out)]  # fmt: skip
     here = os.path.dirname(os.path.abspath(__file__))
-    paths = [here, os.path.join(here, "..", "envs_mjx")]
+    paths = [here, os.path.join(here, "..", "..", "envs_mjx")]
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_DISABLE_MOST_OPTIMIZATIONS": "1"}
     proc = subprocess.run(
         [sys.executable, "-c", DRIVER.format(paths=paths), *flags],

@@ -1,7 +1,7 @@
 """Where the time goes: a profiler trace of the loss gradient or of ``sample``, by source line.
 
-    python -m experiments.profile_step --what grad:cpu:8 --out /tmp/prof          # CPU
-    python -m experiments.profile_step --what grad:paper:64,sample:paper:1:ddim:20 \\
+    python -m experiments.bench.profile_step --what grad:cpu:8 --out /tmp/prof          # CPU
+    python -m experiments.bench.profile_step --what grad:paper:64,sample:paper:1:ddim:20 \\
         --dtype bfloat16 --out $OUT/prof                                        # an H100
 
 Each ``--what`` entry is ``grad:PRESET:BATCH`` (the jitted loss and gradient
@@ -38,7 +38,7 @@ import time
 import jax
 
 import envs_mjx  # noqa: F401  (its XLA workaround must be set before JAX starts)
-from experiments.overrides import parse_value
+from experiments.bench import common
 from ppi_jax import policy as policy_lib
 from ppi_jax import presets
 
@@ -199,47 +199,16 @@ def summarise(events: list[dict], sources: dict, calls: int, top: int) -> dict:
     return out
 
 
-def apply_overrides(cfg, overrides: list[str]) -> None:
-    """``["layer_scan_unroll=0", "diffusion.sample_unroll=0", ...]``: set model-config
-    fields, dotted keys for nested ones (values parsed as JSON where they parse, else
-    kept as strings); unknown keys raise."""
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        *parents, leaf = key.split(".")
-        node = cfg
-        for name in parents:  # dotted keys reach nested fields: diffusion.sample_unroll=0
-            node = node.get(name) if hasattr(node, "get") else None
-        if not sep or not hasattr(node, "keys") or leaf not in node:
-            valid = sorted(node) if hasattr(node, "keys") else sorted(cfg)
-            raise SystemExit(f"--set {item!r}: expected KEY=VALUE with KEY one of {valid}")
-        node[leaf] = parse_value(value)
-
-
-def add_override_flag(parser: argparse.ArgumentParser) -> None:
-    """``--set KEY=VALUE`` (repeatable), read by :func:`apply_overrides`."""
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="model-config override, e.g. --set layer_scan_unroll=1 (repeatable)",
-    )
-
-
 def build_env(task: str, batch: int, part: str):
     """(jitted fn, args, label) of an ``env:TASK:BATCH:PART`` entry (module docstring)."""
     from envs_mjx import registry
-    from envs_mjx.rollout import episode_keys
-    from experiments.bench_env import physics_scan
 
     if part not in ENV_PARTS:
         raise SystemExit(f"env entry: PART must be one of {ENV_PARTS}, got {part!r}")
     env = registry.load(task)
-    states = jax.block_until_ready(
-        jax.jit(jax.vmap(env.reset))(episode_keys(jax.random.key(0), batch))
-    )
+    states = common.reset_states(env, jax.random.key(0), batch)
     if part == "physics":
-        physics = physics_scan(env.mjx_model, env.substeps)
+        physics = common.physics_scan(env.mjx_model, env.substeps)
         return jax.jit(physics), (states.data,), f"env_{task}_b{batch}_physics{env.substeps}"
     hold = states.obs["proprio"]  # (B, 2, 8): target = where the hands are
     return jax.jit(jax.vmap(env.step)), (states, hold), f"env_{task}_b{batch}_control"
@@ -254,7 +223,7 @@ def build(entry: str, dtype: str, attention: str | None, overrides: list[str] = 
         return build_env(parts[1], int(parts[2]), parts[3])
     kind, preset, batch = parts[0], parts[1], int(parts[2])
     cfg = presets.model_config(preset)
-    apply_overrides(cfg, overrides)
+    common.apply_overrides(cfg, overrides)
     cfg.dtype = dtype
     if attention:
         cfg.attention_implementation = attention
@@ -282,9 +251,7 @@ def build(entry: str, dtype: str, attention: str | None, overrides: list[str] = 
 
 def profile_entry(entry: str, args) -> dict:
     fn, fn_args, label = build(entry, args.dtype, args.attention, args.set)
-    t0 = time.perf_counter()
-    compiled = fn.lower(*fn_args).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, compile_s = common.aot_compile(fn, *fn_args)
     sources = hlo_sources(
         compiled.as_text(), _ENV_DIRS if entry.startswith("env:") else _PROJECT_DIRS
     )
@@ -313,62 +280,51 @@ def profile_entry(entry: str, args) -> dict:
 
 
 def format_summary(s: dict) -> str:
+    """The ``## label: totals`` line of a :func:`profile_entry` summary and its tables."""
     lines = [
         f"## {s['label']}: wall {s['wall_ms_per_call']:.2f} ms/call (traced), device busy "
         f"{s['busy_ms_per_call']:.2f} ms, kernel sum {s['kernel_ms_per_call']:.2f} ms, "
         f"{s['kernels_per_call']:.0f} kernels/call, compile {s['compile_s']:.1f} s, "
         f"{100 * s['matched']:.0f} % of events matched to HLO",
     ]
-
     tables = (
         ("source line primitive", s["by_source"]),
         ("source line primitive, by kernels launched", s["by_source_count"]),
         ("HLO op", s["by_op"][:15]),
         ("kernel", s["by_kernel"][:15]),
     )
-    for i, (title, rows) in enumerate(tables):
-        lines += [""] if i else []
-        lines += [f"| {title} | ms/call | share | kernels/call |", "|---|---|---|---|"]
-        lines += [
-            f"| {r['name']} | {r['ms_per_call']:.3f} | {100 * r['share']:.1f} % "
-            f"| {r['kernels_per_call']:.1f} |"
+    for title, rows in tables:
+        cells = [
+            (r["name"], f"{r['ms_per_call']:.3f}", f"{100 * r['share']:.1f} %",
+             f"{r['kernels_per_call']:.1f}")
             for r in rows
-        ]
+        ]  # fmt: skip
+        lines += ["", common.markdown_table((title, "ms/call", "share", "kernels/call"), cells)]
     return "\n".join(lines)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.bench.profile_step", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("--what", default="grad:cpu:8,sample:cpu:1:ddim:10")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     ap.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--top", type=int, default=25)
-    add_override_flag(ap)
+    common.add_override_flag(ap)
     ap.add_argument("--out", default="profile")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
-    device = jax.devices()[0]
-    flags = os.environ.get("XLA_FLAGS", "")
-    print(
-        f"# {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
-        f"dtype {args.dtype}, overrides {args.set}, XLA_FLAGS {flags!r}"
-    )
+    env = common.environment()
+    print(f"{common.environment_line(env)}; dtype {args.dtype}, overrides {args.set}")
     results = []
     for entry in filter(None, args.what.split(",")):
         results.append(profile_entry(entry, args))
         print(format_summary(results[-1]), flush=True)
-        with open(os.path.join(args.out, "summary.json"), "w") as f:
-            json.dump(
-                {
-                    "device": device.device_kind,
-                    "jax": jax.__version__,
-                    "dtype": args.dtype,
-                    "results": results,
-                },
-                f,
-                indent=2,
-            )
+        summary = {"device": env["device"], "jax": env["jax"], "dtype": args.dtype,
+                   "environment": env, "results": results}  # fmt: skip
+        common.write_json(os.path.join(args.out, "summary.json"), summary)
     return results
 
 

@@ -1,10 +1,10 @@
-"""bench_fps: its argument parsers and one tiny run through the Pallas interpreter."""
+"""experiments.bench.fps: its argument parsers and one tiny run through the Pallas interpreter."""
 
 import json
 
 import pytest
 
-from experiments import bench_fps
+from experiments.bench import fps as bench_fps
 
 
 def test_parse_levels_and_configs():

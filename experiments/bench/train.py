@@ -1,7 +1,7 @@
 """Training throughput (samples/s) of the PPI train step, with and without the input pipeline.
 
-    python -m experiments.bench_train --out bench_train.json            # cpu + paper on CPU
-    python -m experiments.bench_train --presets paper --batch paper=64 \\
+    python -m experiments.bench.train --out bench_train.json            # cpu + paper on CPU
+    python -m experiments.bench.train --presets paper --batch paper=64 \\
         --dtype bfloat16 --attention cudnn --steps 50                   # on an H100
 
 For each preset it trains the model of ``experiments/configs/ppi.py`` (the
@@ -24,9 +24,7 @@ not a test.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -34,8 +32,8 @@ import time
 
 import jax
 
+from experiments.bench import common
 from experiments.configs import ppi as ppi_configs
-from experiments.profile_step import add_override_flag, apply_overrides
 from ppi_jax import data, train
 from ppi_jax import policy as policy_lib
 
@@ -69,22 +67,12 @@ def bench_config(
     return config
 
 
-def timed_blocks(run_block, repeats: int) -> float:
-    """Median seconds of ``repeats`` calls of ``run_block`` (each blocks until done)."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run_block()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 def bench_preset(preset: str, batch_size: int, args, workdir: str) -> list[dict]:
     """Both pipeline settings for one preset; returns two table rows."""
     config = bench_config(
         preset, batch_size, args.dtype, args.attention, args.steps, remat=args.remat
     )
-    apply_overrides(config.model, args.set)
+    common.apply_overrides(config.model, args.set)
     m = config.model
     store = os.path.join(workdir, f"{preset}.zarr")
     data.write_synthetic_store(
@@ -136,7 +124,7 @@ def bench_preset(preset: str, batch_size: int, args, workdir: str) -> list[dict]
     holder["wait"] = []
     rows = []
     for name, block in (("excluded", excluded), ("included", included)):
-        seconds = timed_blocks(block, args.repeats)
+        seconds = statistics.median(common.time_calls(block, repeats=args.repeats))
         rows.append(
             {
                 "preset": preset,
@@ -157,35 +145,23 @@ def bench_preset(preset: str, batch_size: int, args, workdir: str) -> list[dict]
     return rows
 
 
-def environment() -> dict:
-    device = jax.devices()[0]
-    return {
-        "backend": jax.default_backend(),
-        "device": getattr(device, "device_kind", str(device)),
-        "num_devices": jax.local_device_count(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "python": platform.python_version(),
-    }
-
-
 def format_table(rows: list[dict]) -> str:
-    header = (
-        f"{'preset':<7} {'pipeline':<9} {'batch':>5} {'samples/s':>10} {'step ms':>9} "
-        f"{'wait':>6} {'host ms':>8} {'compile s':>9}"
-    )
-    lines = [header, "-" * len(header)]
-    for r in rows:
-        lines.append(
-            f"{r['preset']:<7} {r['pipeline']:<9} {r['batch_size']:>5} "
-            f"{r['samples_per_s']:>10.1f} {r['step_ms']:>9.1f} "
-            f"{r['data_wait_fraction']:>6.2f} {r['host_batch_ms']:>8.1f} {r['compile_s']:>9.1f}"
-        )
-    return "\n".join(lines)
+    """The rows of :func:`bench_preset` as an aligned text table."""
+    header = ("preset", "pipeline", "batch", "samples/s", "step ms", "wait", "host ms",
+              "compile s")  # fmt: skip
+    cells = [
+        (r["preset"], r["pipeline"], str(r["batch_size"]), f"{r['samples_per_s']:.1f}",
+         f"{r['step_ms']:.1f}", f"{r['data_wait_fraction']:.2f}", f"{r['host_batch_ms']:.1f}",
+         f"{r['compile_s']:.1f}")
+        for r in rows
+    ]  # fmt: skip
+    return common.text_table(header, cells)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.bench.train", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument("--presets", default="cpu,paper", help="comma-separated presets")
     parser.add_argument(
         "--batch", default="", help="per-preset batch sizes, e.g. cpu=32,paper=64 (defaults: "
@@ -199,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--attention", default="", choices=("", "xla", "cudnn"))
     parser.add_argument("--remat", action="store_true", help="rematerialise layer activations")
     parser.add_argument("--out", default="", help="write the rows and environment as JSON")
-    add_override_flag(parser)
+    common.add_override_flag(parser)
     return parser
 
 
@@ -213,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     for value, name in ((args.steps, "--steps"), (args.repeats, "--repeats")):
         if value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
-    env = environment()
+    env = common.environment()
     rows = []
     with tempfile.TemporaryDirectory() as workdir:
         for preset in presets:
@@ -223,11 +199,10 @@ def main(argv: list[str] | None = None) -> int:
             rows += new
             summary = ", ".join(f"{r['pipeline']} {r['samples_per_s']:.1f}" for r in new)
             print(f"{preset}: samples/s {summary}", flush=True)
-    print(f"\n{env['device']} x{env['num_devices']} ({env['backend']}), jax {env['jax']}")
+    print(f"\n{common.environment_line(env)}")
     print(format_table(rows))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"environment": env, "rows": rows}, f, indent=2)
+        common.write_json(args.out, {"environment": env, "rows": rows})
     return 0
 
 
