@@ -404,7 +404,9 @@ def target_line(r: dict, env: dict) -> str:
 
 # --------------------------------------------------------------------------- CLI
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.bench.eval", description=__doc__.split("\n\n")[0]
+    )
     add = parser.add_argument
     add("--task", default=None, help="default: lift_tray if registered, else lift_ball")
     add("--presets", default=None,
