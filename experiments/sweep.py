@@ -31,12 +31,14 @@ import json
 import math
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
 import traceback
 from typing import NamedTuple
 
+from experiments.overrides import parse_override
 from ppi_jax import errors
 
 RESULTS_DIR = "results"
@@ -46,33 +48,57 @@ DEFAULT_EPISODES = 200
 # the cpu preset's lift_ball cell on a 2-core CPU (README, Results).
 FALLBACK_CELL_S = {"cpu": 1500.0}
 RECORD_VERSION = 1
+TAG_PATTERN = re.compile(r"[a-z0-9_]+")
 
 
 class Cell(NamedTuple):
-    """One results cell."""
+    """One results cell.
+
+    ``overrides``: ((dotted config key, value), ...) set on the preset's config (a
+    training recipe to compare, e.g. colour jitter); ``tag`` names them, and the cell's
+    files live under ``<preset>+<tag>`` instead of ``<preset>``.
+    """
 
     task: str
     variant: str
     preset: str
     seed: int
+    tag: str = ""
+    overrides: tuple = ()
+
+    @property
+    def label(self) -> str:
+        """The preset, with the tag of the overrides: ``cpu`` or ``cpu+color_jitter``."""
+        return f"{self.preset}+{self.tag}" if self.tag else self.preset
 
     @property
     def name(self) -> str:
-        return f"{self.preset}/{self.task}/{self.variant}/seed{self.seed}"
+        return f"{self.label}/{self.task}/{self.variant}/seed{self.seed}"
+
+
+def record_label(record: dict) -> str:
+    """:attr:`Cell.label` of a results record (records without a tag: the preset)."""
+    return f"{record['preset']}+{record['tag']}" if record.get("tag") else record["preset"]
 
 
 # ------------------------------------------------------------------------ the grid
-def grid(tasks, variants, seeds, preset: str) -> list[Cell]:
+def grid(tasks, variants, seeds, preset: str, tag: str = "", overrides=()) -> list[Cell]:
     """Cells in task-major order (all cells of a task share its demonstrations)."""
-    return [Cell(t, v, preset, int(s)) for t in tasks for v in variants for s in seeds]
+    overrides = tuple((str(k), v) for k, v in overrides)
+    if overrides and not TAG_PATTERN.fullmatch(tag):
+        raise ValueError(f"config overrides need a --tag of [a-z0-9_] to name them, got {tag!r}")
+    if tag and not overrides:
+        raise ValueError(f"--tag {tag!r} names overrides, but there are none (--set KEY=VALUE)")
+    return [Cell(t, v, preset, int(s), tag, overrides)
+            for t in tasks for v in variants for s in seeds]  # fmt: skip
 
 
 def result_path(results_dir: str, cell: Cell) -> str:
-    return os.path.join(results_dir, cell.preset, cell.task, cell.variant, f"seed{cell.seed}.json")
+    return os.path.join(results_dir, cell.label, cell.task, cell.variant, f"seed{cell.seed}.json")
 
 
 def run_dir(runs_dir: str, cell: Cell) -> str:
-    return os.path.join(runs_dir, cell.preset, cell.task, cell.variant, f"seed{cell.seed}")
+    return os.path.join(runs_dir, cell.label, cell.task, cell.variant, f"seed{cell.seed}")
 
 
 def read_record(path: str) -> dict | None:
@@ -103,7 +129,7 @@ def estimate_cell_s(preset: str, results_dir: str) -> float | None:
     totals = [
         sum(r["wall_s"].values())
         for r in iter_records(results_dir)
-        if r.get("preset") == preset and r.get("status") == "done"
+        if record_label(r) == preset and r.get("status") == "done"
     ]
     if totals:
         return float(sum(totals) / len(totals))
@@ -132,8 +158,28 @@ def cell_config(cell: Cell, episodes: int):
     config.seed = int(cell.seed)
     config.eval.num_episodes = int(episodes)
     config.run_name = cell.name.replace("/", "_")
+    for key, value in cell.overrides:
+        set_config_value(config, key, value)
     config.lock()
     return config
+
+
+def set_config_value(config, key: str, value) -> None:
+    """``config.<dotted key> = value``; ValueError for a key the config does not have or a
+    value of the wrong type (``--set train.color_max_hue=3.14``)."""
+    *parents, leaf = key.split(".")
+    node = config
+    for i, part in enumerate(parents):
+        if part not in node or not hasattr(node[part], "keys"):
+            section = ".".join(parents[: i + 1])
+            raise ValueError(f"--set {key}: the config has no section {section!r}")
+        node = node[part]
+    if leaf not in node:
+        raise ValueError(f"--set {key}: the config has no key {key!r}")
+    try:
+        node[leaf] = value
+    except TypeError as error:
+        raise ValueError(f"--set {key}={value!r}: {error}") from None
 
 
 def config_hash(config) -> str:
@@ -210,6 +256,16 @@ def eval_fields(summary: dict) -> dict:
     }
 
 
+def cell_fields(cell: Cell) -> dict:
+    """A results file's cell fields: task, variant, preset, seed, and for a tagged recipe
+    its ``tag`` and ``overrides`` {dotted key: value}."""
+    fields = {"task": cell.task, "variant": cell.variant, "preset": cell.preset,
+              "seed": cell.seed}  # fmt: skip
+    if cell.tag:
+        fields.update(tag=cell.tag, overrides=dict(cell.overrides))
+    return fields
+
+
 def cell_record(cell: Cell, config, train_summary: dict, evaluation: dict, scene: dict,
                 wall_s: dict) -> dict:  # fmt: skip
     """The results file of a finished cell.
@@ -224,7 +280,7 @@ def cell_record(cell: Cell, config, train_summary: dict, evaluation: dict, scene
     """
     return {
         "record_version": RECORD_VERSION,
-        **cell._asdict(),
+        **cell_fields(cell),
         "status": "done",
         **eval_fields(evaluation),
         "train_steps": int(train_summary["step"]),
@@ -249,7 +305,7 @@ def failed_record(cell: Cell, config, error: BaseException, wall_s: dict) -> dic
     """The results file of a cell that raised: the error, where it happened, no numbers."""
     return {
         "record_version": RECORD_VERSION,
-        **cell._asdict(),
+        **cell_fields(cell),
         "status": "failed",
         "error": f"{type(error).__name__}: {error}",
         "traceback": traceback.format_exc(limit=8),
@@ -392,6 +448,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="episodes per generalisation scene (0: --episodes)",
     )
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   type=parse_override, help="config value of every cell (dotted key; "
+                   "repeatable), e.g. train.color_max_hue=3.14; needs --tag")  # fmt: skip
+    p.add_argument("--tag", default="", help="name of the --set values: results under "
+                   "<preset>+<tag>")  # fmt: skip
     p.add_argument("--results", default=RESULTS_DIR, help=f"results root (default {RESULTS_DIR})")
     p.add_argument("--runs", default=RUNS_DIR, help=f"run directories (default {RUNS_DIR})")
     p.add_argument("--retry_failed", action="store_true", help="rerun cells that failed")
@@ -423,7 +484,10 @@ def parse_cells(args) -> list[Cell]:
     from envs_mjx import variants as scenes
 
     args.scene_variants = [v for v in scenes.expand(args.scene_variants) if v != scenes.DEFAULT]
-    return grid(tasks, variants, args.seeds, args.preset)
+    cells = grid(tasks, variants, args.seeds, args.preset, args.tag, args.overrides)
+    if args.overrides:
+        cell_config(cells[0], args.episodes)  # a bad key fails now, not in the first cell
+    return cells
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -434,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    per_cell = estimate_cell_s(args.preset, args.results)
+    per_cell = estimate_cell_s(cells[0].label if cells else args.preset, args.results)
     total = None if per_cell is None else per_cell * len(left)
     print(f"{len(cells)} cells, {len(cells) - len(left)} finished, {len(left)} left "
           f"(about {_fmt_s(per_cell)} each, {_fmt_s(total)} in all)")  # fmt: skip

@@ -24,7 +24,7 @@ def test_grid_is_task_major_and_all_expands():
     # All cells of a task are adjacent: its demonstrations are made once, then reused.
     tasks = [c.task for c in cells]
     assert tasks == sorted(tasks, key=tasks.index)
-    assert [c[1:] for c in cells[:4]] == [
+    assert [c[1:4] for c in cells[:4]] == [
         ("ppi", "cpu", 0),
         ("ppi", "cpu", 1),
         ("keyframe", "cpu", 0),
@@ -155,3 +155,36 @@ def test_train_wall_time_adds_up_the_processes_of_a_resumed_run(tmp_path):
         f.write("\n".join(json.dumps(r) for r in lines) + "\n")
     assert sweep.train_wall_s(str(tmp_path)) == pytest.approx(200.0)
     assert sweep.train_wall_s(str(tmp_path / "missing")) == 0.0
+
+
+def test_overrides_set_config_values_under_their_tag(tmp_path):
+    overrides = (("train.color_max_hue", 3.14), ("train.color_brightness_min", 0.3))
+    (cell,) = sweep.grid(["lift_ball"], ["ppi"], [0], "cpu", "color_jitter", overrides)
+    assert cell.name == "cpu+color_jitter/lift_ball/ppi/seed0"
+    assert sweep.result_path(str(tmp_path), cell) == str(
+        tmp_path / "cpu+color_jitter" / "lift_ball" / "ppi" / "seed0.json"
+    )
+    config = sweep.cell_config(cell, 200)
+    assert (config.train.color_max_hue, config.train.color_brightness_min) == (3.14, 0.3)
+    plain = sweep.cell_config(sweep.Cell("lift_ball", "ppi", "cpu", 0), 200)
+    assert plain.train.color_max_hue != 3.14
+    assert sweep.config_hash(config) != sweep.config_hash(plain)
+    assert sweep.record_label({"preset": "cpu", "tag": "color_jitter"}) == "cpu+color_jitter"
+    assert sweep.record_label({"preset": "cpu"}) == "cpu"  # records written before tags
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--set", "train.no_such_key=1", "--tag", "x"], "no key 'train.no_such_key'"),
+        (["--set", "nosection.key=1", "--tag", "x"], "no section 'nosection'"),
+        (["--set", "train.num_steps=fast", "--tag", "x"], "train.num_steps='fast'"),
+        (["--set", "train.num_steps=10"], "need a --tag"),
+        (["--set", "train.num_steps=10", "--tag", "Bad Tag"], "need a --tag"),
+        (["--tag", "lonely"], "there are none"),
+    ],
+)
+def test_bad_overrides_are_named_before_any_cell_runs(argv, message, capsys, tmp_path):
+    code = sweep.main(["--tasks", "lift_ball", "--dry_run", "--results", str(tmp_path), *argv])
+    assert code == 2
+    assert message in capsys.readouterr().err
