@@ -68,7 +68,8 @@ ABOVE_TABLE_TASKS = ("lift_ball", "handover_item_easy", "put_item_in_drawer")
 # Policy-input crop boxes of their own, as heights above the table top (m): sweep_to_dustpan
 # draws its points from the sweeping layer, 2 mm to 25 cm above the table (the broom's
 # handle top is at 19 cm): without it the arms are about 88 % of the points that are not
-# background, and the dirt about 1 of the 256.
+# background, and the dirt about 1 of the 256; with it (and the task's cloud starting 2 mm
+# above the table) ~5.5 of the 256 are on the dirt, 45 on the broom, 136 on the dustpan.
 TASK_CROP_HEIGHTS = {"sweep_to_dustpan": (0.002, 0.25)}
 
 
