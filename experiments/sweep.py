@@ -474,7 +474,7 @@ def parse_cells(args) -> list[Cell]:
     for variant in variants:
         if variant not in presets.VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; valid: {', '.join(presets.VARIANTS)}")
-    known = (*presets.PRESETS, *ppi_configs.TRAINING_PRESETS)
+    known = (*ppi_configs.MODEL_PRESETS, *ppi_configs.TRAINING_PRESETS)
     if args.preset not in known:
         raise ValueError(f"unknown preset {args.preset!r}; valid: {', '.join(known)}")
     if args.episodes < 1 or args.scene_episodes < 0:

@@ -12,9 +12,16 @@ policy and the trainer read. Presets:
   only: the parity check runs 8 of 36).
 - ``simple``: Simple PPI: 512 scene points, 64 scene tokens, 50 query
   points, half the layers, DDIM 5.
-- ``cpu``: a small model that trains in minutes on 2 CPU cores, in the compact
-  form (``COMPACT_FORM``) with GELU MLPs: tuned choices listed in ``model_config``,
-  each with its reason (measured: docs/cpu_form_runs.json).
+- ``cpu``: the model of the CPU default run (``python -m experiments.train``), which
+  trains in minutes on 2 CPU cores: width 48 (4 heads of 12), 256 cloud points,
+  PointNet++ 64 -> 16 scene tokens, 32 query points, a 16-step chunk (4 keyposes), one
+  layer per stack, 100 diffusion steps with betas ten times the paper's, DDIM 10; in the
+  compact form (``COMPACT_FORM``) with GELU MLPs. Tuned choices are listed in
+  ``model_config``, each with its reason (measured: docs/cpu_form_runs.json).
+- ``tiny``: the ``cpu`` model shrunk until it compiles in seconds (width 24, 32 points,
+  one PointNet++ level of 8 centroids, 8 query points, a 6-step chunk, 50 diffusion
+  steps, DDIM 3): for tests and the notebooks' smoke mode, it exercises the code and
+  learns nothing.
 
 Variants (the paper's ablation table, one model code path):
 ``ppi`` (pointflow -> keypose -> continuous), ``continuous``, ``keyframe``,
@@ -35,7 +42,7 @@ VARIANTS = {
     "continuous_on_keypose": (False, True, True),
     "continuous_on_pointflow": (True, False, True),
 }
-PRESETS = ("paper", "simple", "cpu")
+PRESETS = ("paper", "simple", "cpu", "tiny")
 MLP_ACTIVATIONS = ("gelu", "relu")  # model.mlp_activation
 # The choices of the keys below; the first of each is the authors' form.
 CHOICES = {
@@ -200,18 +207,19 @@ def model_config(preset: str = "paper", variant: str = "ppi") -> ml_collections.
         c.pointflow_head_layers = 1
         c.diffusion.sampler = "ddim"
         c.diffusion.num_inference_steps = 5
-    elif preset == "cpu":
-        c.width = 96
+    elif preset in ("cpu", "tiny"):
+        c.width = 48
         c.num_heads = 4
-        c.ffn_hidden = 96
-        c.state_hidden = 64
-        c.num_points = 512
+        c.ffn_hidden = 48
+        c.state_hidden = 48
+        c.num_points = 256
         c.feature_dim = 3
         c.lang_dim = 16
         c.num_query = 32
+        c.horizon = 16
         c.sa_levels = [
-            dict(num_centroids=128, radius=0.06, nsample=16, mlp=(32, 32, 64)),
-            dict(num_centroids=32, radius=0.12, nsample=16, mlp=(64, 64, 96)),
+            dict(num_centroids=64, radius=0.06, nsample=16, mlp=(32, 32, 64)),
+            dict(num_centroids=16, radius=0.12, nsample=16, mlp=(64, 64, 48)),
         ]
         c.num_cross_layers = 1
         c.num_stage_layers = 1
@@ -225,11 +233,23 @@ def model_config(preset: str = "paper", variant: str = "ppi") -> ml_collections.
         # 64 episodes) the authors' layer forms and heads reached lower validation loss but
         # 22-34 % closed-loop success in four runs, the compact form 78 %, the compact
         # layers with the authors' loss 56 % (docs/cpu_form_runs.json). Radii in metres
-        # [box]: 6 and 12 cm fit this preset's 256-512-point clouds.
+        # [box]: 6 and 12 cm fit this preset's 256-point clouds.
         c.update(COMPACT_FORM)
         c.diffusion.num_train_steps = 100
+        # Betas 1e-3..0.2 [1e-4..0.02]: 100 training steps of the paper's scaled-linear
+        # betas leave abar_T = 0.48, so training never sees pure noise, yet sampling starts
+        # from it (measured: 37.5 % success). Ten times the betas, the 1000-step schedule
+        # coarsened tenfold, end at abar_T = 5e-4 like the paper's (7e-4).
+        c.diffusion.beta_start = 1e-3
+        c.diffusion.beta_end = 0.2
         c.diffusion.sampler = "ddim"
         c.diffusion.num_inference_steps = 10
+        if preset == "tiny":  # the same model, small enough to compile in seconds
+            c.update(width=24, num_heads=2, ffn_hidden=24, state_hidden=16, num_points=32,
+                     num_query=8, horizon=6)  # fmt: skip
+            c.sa_levels = [dict(num_centroids=8, radius=0.1, nsample=8, mlp=(16, 24))]
+            c.diffusion.num_train_steps = 50
+            c.diffusion.num_inference_steps = 3
     validate(c)
     return c
 

@@ -4,7 +4,7 @@ Cases (name: preset, sampler, steps):
   paper_ddim20   paper-size model, DDIM 20 steps (real-robot setting)
   paper_ddpm1000 paper-size model, DDPM 1000 steps (the authors' simulation setting; batch 1)
   simple_ddim5   Simple PPI, DDIM 5 steps
-  cpu_ddim10     the small CPU preset, DDIM 10 steps
+  cpu_ddim10     the cpu preset (the CPU default run's model), DDIM 10 steps
 
 Latency is the wall time of one jitted ``sample`` call (scene encoding and the
 whole denoising loop), after compilation, median over repeats, with

@@ -42,6 +42,8 @@ from ppi_jax import presets, train
 
 DEFAULT_ARG = "lift_ball,cpu"
 DEFAULT_TASK, DEFAULT_PRESET, DEFAULT_VARIANT = "lift_ball", "paper", "ppi"
+# The model presets with a training recipe here: ``tiny`` (``presets``) is a test model.
+MODEL_PRESETS = tuple(p for p in presets.PRESETS if p != "tiny")
 # Training presets beyond the model presets: name -> the model preset it trains.
 TRAINING_PRESETS = {"paper_long": "paper", "cpu_long": "cpu"}
 # Training steps of cpu_long: 6.7x the cpu recipe's 2,400, for the tasks that 2,400 leave
@@ -88,14 +90,14 @@ def parse_arg(arg: str | None) -> tuple[str, str, str]:
     for token in (t.strip() for t in arg.split(",")):
         if token in tasks:
             kind = "task"
-        elif token in presets.PRESETS or token in TRAINING_PRESETS:
+        elif token in MODEL_PRESETS or token in TRAINING_PRESETS:
             kind = "preset"
         elif token in presets.VARIANTS:
             kind = "variant"
         else:
             raise ValueError(
                 f"config argument {arg!r}: unknown part {token!r}; tasks {tasks}, presets "
-                f"{presets.PRESETS + tuple(TRAINING_PRESETS)}, variants {tuple(presets.VARIANTS)}"
+                f"{MODEL_PRESETS + tuple(TRAINING_PRESETS)}, variants {tuple(presets.VARIANTS)}"
             )
         if kind in seen:
             raise ValueError(f"config argument {arg!r} names two {kind}s: {seen[kind]}, {token}")
@@ -106,43 +108,13 @@ def parse_arg(arg: str | None) -> tuple[str, str, str]:
     return task, preset, variant
 
 
-def cpu_model(variant: str) -> ml_collections.ConfigDict:
-    """The ``cpu`` preset narrowed further so the CPU demo trains in minutes on 2 cores.
-
-    Width 48 (4 heads of 12), 256 cloud points, PointNet++ 64 -> 16 scene
-    tokens, 32 query points, a 16-step chunk (4 keyposes), 100 diffusion
-    steps, DDIM 10 at inference.
-    """
-    m = presets.model_config("cpu", variant)
-    m.width = 48
-    m.num_heads = 4
-    m.ffn_hidden = 48
-    m.state_hidden = 48
-    m.num_points = 256
-    m.horizon = 16
-    m.sa_levels = [
-        dict(num_centroids=64, radius=0.06, nsample=16, mlp=(32, 32, 64)),
-        dict(num_centroids=16, radius=0.12, nsample=16, mlp=(64, 64, 48)),
-    ]
-    # 100 training steps of the paper's 1e-4..0.02 scaled-linear betas leave
-    # abar_T = 0.48: training never sees pure noise, yet sampling starts from it
-    # (measured: 37.5 % success). Ten times the betas, the 1000-step schedule
-    # coarsened tenfold, end at abar_T = 5e-4 like the paper's (7e-4).
-    m.diffusion.beta_start = 1e-3
-    m.diffusion.beta_end = 0.2
-    return m
-
-
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     """The full config of a task / preset / variant (see the module docstring)."""
     task, preset, variant = parse_arg(arg)
     c = train.default_config()
     c.task = task
     model_preset = TRAINING_PRESETS.get(preset, preset)
-    if model_preset == "cpu":
-        c.model = cpu_model(variant)
-    else:
-        c.model = presets.model_config(model_preset, variant)
+    c.model = presets.model_config(model_preset, variant)
     c.model.feature_dim = 3  # colours
     num_points = int(c.model.num_points)
     c.data.path = f"data/{task}.zarr" if num_points <= 2048 else f"data/{task}_{num_points}.zarr"

@@ -31,7 +31,7 @@ from envs_mjx.camera import CameraSpec  # noqa: E402
 from envs_mjx.rollout import Policy, episode_keys, expert_policy, rollout_episodes  # noqa: E402
 from experiments import evaluate  # noqa: E402
 from experiments.configs import ppi  # noqa: E402
-from ppi_jax import checkpoint  # noqa: E402
+from ppi_jax import checkpoint, presets  # noqa: E402
 from ppi_jax import policy as policy_lib  # noqa: E402
 
 NUM_POINTS = 48
@@ -40,17 +40,7 @@ EPISODE_STEPS = 12
 
 def tiny_run_config(store: str):
     c = ppi.get_config("lift_ball,cpu")
-    m = c.model
-    m.width = 24
-    m.num_heads = 2
-    m.ffn_hidden = 24
-    m.state_hidden = 16
-    m.num_points = 32
-    m.num_query = 8
-    m.horizon = 6
-    m.sa_levels = [dict(num_centroids=8, radius=0.1, nsample=8, mlp=(16, 24))]
-    m.diffusion.num_train_steps = 50
-    m.diffusion.num_inference_steps = 3
+    c.model = presets.model_config("tiny", c.model.variant)
     c.data.path = store  # never written: the env comes from make_env
     c.data.crop_lo, c.data.crop_hi = (), ()
     c.data.pad_to = 0

@@ -20,7 +20,7 @@ from test_rollout import make_toy_env  # noqa: E402
 from experiments import policy_adapter  # noqa: E402
 from experiments import train as train_main  # noqa: E402
 from experiments.configs import ppi  # noqa: E402
-from ppi_jax import train  # noqa: E402
+from ppi_jax import presets, train  # noqa: E402
 
 NUM_POINTS = 48
 
@@ -31,17 +31,7 @@ class Crash(RuntimeError):
 
 def smoke_config(tmp_path):
     c = ppi.get_config("lift_ball,cpu")
-    m = c.model
-    m.width = 24
-    m.num_heads = 2
-    m.ffn_hidden = 24
-    m.state_hidden = 16
-    m.num_points = 32
-    m.num_query = 8
-    m.horizon = 6
-    m.sa_levels = [dict(num_centroids=8, radius=0.1, nsample=8, mlp=(16, 24))]
-    m.diffusion.num_train_steps = 50
-    m.diffusion.num_inference_steps = 3
+    c.model = presets.model_config("tiny", c.model.variant)
     c.data.path = str(tmp_path / "toy.zarr")
     c.data.crop_lo, c.data.crop_hi = (), ()  # the lift_ball crop box means nothing here
     c.demos.update(num_episodes=6, batch=4, settle_steps=2, num_points=NUM_POINTS)
@@ -93,13 +83,12 @@ def test_demos_train_crash_resume_load_and_evaluate(tmp_path):
 def test_adapter_builds_training_shaped_observations():
     import jax
 
-    from ppi_jax import observation, presets
+    from ppi_jax import observation
     from ppi_jax import policy as policy_lib
 
     env = make_toy_env(num_points=NUM_POINTS)
     state = env.reset(jax.random.PRNGKey(0))
-    cfg = presets.model_config("cpu")
-    cfg.num_points, cfg.num_query = 32, 8
+    cfg = presets.model_config("tiny")  # 32 points, 8 query points, a 6-step chunk
     segment = np.asarray(state.obs["segment"])
     points = np.asarray(state.obs["points"])
     q = observation.first_frame_queries(jax.random.PRNGKey(1), state.obs, env.tracked_object, 8)
@@ -175,6 +164,29 @@ def test_cpu_long_is_the_cpu_recipe_with_only_its_training_length_changed():
     for d in (a, b):
         d["train"].pop("num_steps"), d["train"].pop("checkpoint_every"), d.pop("run_name")
     assert a == b  # same model, data, demos and evaluation
+
+
+def test_cpu_configs_train_the_cpu_preset_and_tiny_is_it_shrunk():
+    for arg in ("lift_ball,cpu", "handover_item_easy,cpu_long,keyframe"):
+        m = ppi.get_config(arg).model
+        assert m.to_dict() == presets.model_config("cpu", m.variant).to_dict(), arg
+    cpu = presets.model_config("cpu")
+    assert (cpu.width, cpu.num_heads, cpu.ffn_hidden, cpu.state_hidden) == (48, 4, 48, 48)
+    assert (cpu.num_points, cpu.num_query, cpu.num_keyposes, cpu.horizon) == (256, 32, 4, 16)
+    assert [(lvl["num_centroids"], lvl["mlp"][-1]) for lvl in cpu.sa_levels] == [(64, 64), (16, 48)]
+    d = cpu.diffusion
+    assert (d.num_train_steps, d.beta_start, d.beta_end) == (100, 1e-3, 0.2)
+    assert (d.sampler, d.num_inference_steps) == ("ddim", 10)
+    tiny, cpu = presets.model_config("tiny").to_dict(), cpu.to_dict()
+    assert {k for k in cpu if tiny[k] != cpu[k]} == {
+        "preset", "width", "num_heads", "ffn_hidden", "state_hidden", "num_points", "num_query",
+        "horizon", "sa_levels", "diffusion",
+    }  # fmt: skip
+    assert {k for k in cpu["diffusion"] if tiny["diffusion"][k] != cpu["diffusion"][k]} == {
+        "num_train_steps", "num_inference_steps",
+    }  # fmt: skip
+    with pytest.raises(ValueError, match="unknown part 'tiny'"):
+        ppi.get_config("lift_ball,tiny")  # a test model, without a training recipe
 
 
 @pytest.mark.parametrize(

@@ -34,10 +34,11 @@ STEP = 7
 
 
 def micro_config(variant="ppi"):
-    c = presets.model_config("cpu", variant)
-    c.update(width=12, num_heads=2, ffn_hidden=12, state_hidden=8, num_points=24, num_query=4,
-             num_keyposes=2, horizon=3, lang_dim=4, feature_dim=3, num_cross_layers=1,
-             num_stage_layers=2, num_head_layers=0)  # fmt: skip
+    """The tiny preset narrowed further, with two stage layers and no head layers."""
+    c = presets.model_config("tiny", variant)
+    c.update(width=12, ffn_hidden=12, state_hidden=8, num_points=24, num_query=4,
+             num_keyposes=2, horizon=3, lang_dim=4, num_stage_layers=2,
+             num_head_layers=0)  # fmt: skip
     c.sa_levels = [dict(num_centroids=6, radius=0.4, nsample=4, mlp=(12,))]
     c.diffusion.num_train_steps = 20
     c.diffusion.num_inference_steps = 2
@@ -300,10 +301,16 @@ def test_cli_random_init_writes_the_figure(monkeypatch, tmp_path, capsys):
 
     from experiments import attention_maps as cli
     from experiments import evaluate
-    from experiments.configs import ppi
 
     cfg = micro_config("keyframe")
-    monkeypatch.setattr(ppi, "cpu_model", micro_config)
+    real_config = cli.random_init_config
+
+    def micro_run_config(task, preset, variant):
+        config = real_config(task, preset, variant)
+        config.model = micro_config(variant)
+        return config
+
+    monkeypatch.setattr(cli, "random_init_config", micro_run_config)
     toy = make_toy_env(num_points=cfg.num_points + 8)
     monkeypatch.setattr(evaluate, "make_env", lambda task, variant="default", run_config=None: toy)
     out = tmp_path / "fig" / "attention.png"

@@ -19,11 +19,10 @@ N_PTS = 48  # stored points per frame
 
 
 def model_config(num_points=32, num_query=8, horizon=6):
-    m = presets.model_config("cpu")
+    m = presets.model_config("tiny")
     m.num_points = num_points
     m.num_query = num_query
     m.horizon = horizon
-    m.sa_levels = [dict(num_centroids=8, radius=0.1, nsample=4, mlp=(16, 96))]
     return m
 
 

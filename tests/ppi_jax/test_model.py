@@ -13,24 +13,16 @@ from ppi_jax.model import PPIDenoiser
 
 
 def tiny_config(variant="ppi"):
-    """The cpu preset shrunk further, in the authors' form (radii in metres)."""
-    c = presets.model_config("cpu", variant)
+    """The tiny preset in the authors' form (radii in metres), with two PointNet++ levels
+    and sizes of its own (48 points, 6 query points, 2 keyposes, a 5-step chunk, DDIM 5)."""
+    c = presets.model_config("tiny", variant)
     c.update(presets.AUTHORS_FORM)
     c.sa_frame = "metres"
-    c.width = 24
-    c.num_heads = 2
-    c.ffn_hidden = 24
-    c.state_hidden = 16
-    c.num_points = 48
-    c.num_query = 6
-    c.num_keyposes = 2
-    c.horizon = 5
-    c.lang_dim = 4
+    c.update(num_points=48, num_query=6, num_keyposes=2, horizon=5, lang_dim=4)
     c.sa_levels = [
         dict(num_centroids=16, radius=0.3, nsample=8, mlp=(16, 16)),
         dict(num_centroids=8, radius=0.6, nsample=8, mlp=(24, 24)),
     ]
-    c.diffusion.num_train_steps = 50
     c.diffusion.num_inference_steps = 5
     presets.validate(c)
     return c

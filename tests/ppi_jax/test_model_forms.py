@@ -144,9 +144,10 @@ def test_faithful_and_compact_forms_differ_only_by_their_config_keys():
                 presets.validate(bad)
     compact = tiny_config("ppi")
     compact.update(presets.COMPACT_FORM)
-    assert presets.model_config("cpu").to_dict() == dict(
-        presets.model_config("cpu").to_dict(), **presets.COMPACT_FORM
-    )  # the cpu preset is the compact form
+    for name in ("cpu", "tiny"):  # the cpu preset and its shrunk copy are the compact form
+        assert presets.model_config(name).to_dict() == dict(
+            presets.model_config(name).to_dict(), **presets.COMPACT_FORM
+        )
     simple = presets.model_config("simple")  # half the layers: one pointflow-head layer
     assert all(
         simple[k] == v for k, v in presets.AUTHORS_FORM.items() if k != "pointflow_head_layers"

@@ -32,20 +32,9 @@ KILL_AT = 6  # the killed run dies after logging step 6; its last checkpoint is 
 
 
 def tiny_config(store: str):
-    """A model small enough to compile fast."""
+    """The tiny preset (a model small enough to compile fast) with a short training run."""
     c = train.default_config()
-    c.model = presets.model_config("cpu", "continuous")
-    m = c.model
-    m.width = 24
-    m.num_heads = 2
-    m.ffn_hidden = 24
-    m.state_hidden = 16
-    m.num_points = 32
-    m.num_query = 8
-    m.horizon = 6
-    m.sa_levels = [dict(num_centroids=8, radius=0.1, nsample=8, mlp=(16, 24))]
-    m.diffusion.num_train_steps = 50
-    m.diffusion.num_inference_steps = 3
+    c.model = presets.model_config("tiny", "continuous")
     c.data.path = store
     c.train.update(
         batch_size=4, num_steps=NUM_STEPS, learning_rate=3e-3, warmup_steps=2, log_every=2,

@@ -4,8 +4,8 @@ The fast test runs the ``cpu`` preset through the real harness (trainer config,
 policy adapter, ``evaluate.evaluate_policy``, component timings) on the pure-JAX
 toy env of tests/envs_mjx/test_rollout.py: ``evaluate.make_env`` is patched, and so
 is ``bench_eval.env_components`` (the toy env has no MJX model to ray-cast), so
-nothing compiles MJX physics; the preset's model is shrunk (width 24, 32 points)
-to keep its two compilations (rollout, policy component) short. The same command
+nothing compiles MJX physics; the ``tiny`` model stands in for the preset's to keep
+its two compilations (rollout, policy component) short. The same command
 on the real lift_tray env with the real ``cpu`` model is marked slow (about 5
 minutes on 2 CPU cores, 3 of them compiling the rollout).
 """
@@ -26,6 +26,7 @@ from test_rollout import make_toy_env  # noqa: E402
 
 from experiments import evaluate  # noqa: E402
 from experiments.bench import eval as bench_eval  # noqa: E402
+from ppi_jax import presets  # noqa: E402
 
 REAL_PRESET_CONFIG = bench_eval.preset_config
 BATCH, EPISODES, MAX_STEPS = 2, 4, 12  # 2 batches; 2 policy calls, 20 executed steps
@@ -33,12 +34,13 @@ BATCH, EPISODES, MAX_STEPS = 2, 4, 12  # 2 batches; 2 policy calls, 20 executed 
 
 
 def tiny_preset_config(task, preset, dtype, attention):
-    """The benchmark's config with the ``cpu`` model shrunk further (compile time)."""
+    """The benchmark's config with the ``tiny`` model in place of the preset's (compile
+    time), its chunk long enough for the benchmark's replanning every 10 steps."""
     config = REAL_PRESET_CONFIG(task, preset, dtype, attention)
-    m = config.model
-    m.update(width=24, num_heads=2, ffn_hidden=24, state_hidden=16, num_points=32,
-             num_query=8, horizon=11)  # fmt: skip
-    m.sa_levels = [dict(num_centroids=8, radius=0.1, nsample=8, mlp=(16, 24))]
+    real = config.model
+    config.model = presets.model_config("tiny", real.variant)
+    config.model.update(dtype=real.dtype, attention_implementation=real.attention_implementation,
+                        horizon=11)  # fmt: skip
     return config
 
 

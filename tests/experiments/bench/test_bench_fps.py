@@ -12,8 +12,9 @@ def test_parse_levels_and_configs():
     # Preset names stand for their PointNet++ levels (REFERENCE: paper 6144 -> 3072 -> 1024).
     assert bench_fps.parse_levels("paper,40:9") == [(6144, 3072), (3072, 1024), (40, 9)]
     assert bench_fps.parse_levels("simple") == [(512, 256), (256, 64)]
+    assert bench_fps.parse_levels("cpu,tiny") == [(256, 64), (64, 16), (32, 8)]
     assert bench_fps.parse_pallas_configs("1:select,16:scalar") == [(1, "select"), (16, "scalar")]
-    for bad in ("512", "64:128", "a:b", "64:0", "tiny"):
+    for bad in ("512", "64:128", "a:b", "64:0", "huge"):
         with pytest.raises(SystemExit, match="--levels entry"):
             bench_fps.parse_levels(bad)
     with pytest.raises(SystemExit, match="--pallas_configs entry"):
