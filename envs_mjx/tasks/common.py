@@ -33,6 +33,11 @@ def layout_frame(key: jax.Array, config: ml_collections.ConfigDict) -> tuple[jax
     return jnp.asarray(scene.WORKSPACE_CENTER) + offset, yaw
 
 
+def holds(info: dict, touch: dict, arm: int, obj) -> jax.Array:
+    """() bool: hand ``arm`` holds object ``obj`` (a grasp weld, or a pinch this step)."""
+    return info["grasp"][arm, obj] | touch["pinch"][arm, obj]
+
+
 def rotate_xy(xy: jax.Array, yaw: jax.Array) -> jax.Array:
     """Rotates (..., 2) vectors by ``yaw`` about z."""
     c, s = jnp.cos(yaw), jnp.sin(yaw)

@@ -85,7 +85,7 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
 
 def holds(touch: dict, info: dict, arm: int) -> jax.Array:
     """() bool: gripper ``arm`` holds the cube (grasp weld or pinch)."""
-    return info["grasp"][arm, 0] | touch["pinch"][arm, 0]
+    return common.holds(info, touch, arm, 0)
 
 
 def success(config, si, data, info, touch) -> jax.Array:

@@ -258,15 +258,12 @@ def milestones(config, si, data, info, touch) -> jax.Array:
     v = variation(info["instruction"])
     drawer = 1 + v
 
-    def holds(arm, obj):
-        return info["grasp"][arm, obj] | touch["pinch"][arm, obj]
-
     opening = data.qpos[_slide_qpos_adr(si)[v]]
     bottom = info["object_pose"][0, 2] - config.cube_half
     return jnp.stack([
-        holds(1, drawer),
+        common.holds(info, touch, 1, drawer),
         opening >= 0.5 * config.expert_open,
-        holds(0, 0),
+        common.holds(info, touch, 0, 0),
         bottom - scene.TABLE_TOP_Z >= 0.05,
     ])  # fmt: skip
 

@@ -271,12 +271,14 @@ def milestones(config, si, data, info, touch) -> jax.Array:
     the five particles are inside the dustpan (the success needs all five)."""
     del si, data
 
-    def holds(arm, obj):
-        return info["grasp"][arm, obj] | touch["pinch"][arm, obj]
-
     poses = info["object_pose"]
     inside = jnp.sum(inside_pan(config, poses[1], poses[2:, :3]))
-    return jnp.stack([holds(1, 0), holds(0, 1), inside >= 1, inside >= 3])
+    return jnp.stack([
+        common.holds(info, touch, 1, 0),
+        common.holds(info, touch, 0, 1),
+        inside >= 1,
+        inside >= 3,
+    ])  # fmt: skip
 
 
 def arc_point(center, e_x, e_y, radius, alpha) -> tuple[jax.Array, jax.Array]:
