@@ -67,12 +67,16 @@ AUTHORS_REPLAN = dict(push_box=10, lift_ball=5, lift_tray=10, put_item_in_drawer
 # 2.5 % and 5.0 % of 200, so its failure lies elsewhere). Not push_box, whose target plate
 # lies flat on the table.
 ABOVE_TABLE_TASKS = ("lift_ball", "handover_item_easy", "put_item_in_drawer")
-# Policy-input crop boxes of their own, as heights above the table top (m): sweep_to_dustpan
+# Policy-input crop heights above the table top (m), per task: the ABOVE_TABLE_TASKS from
+# 1 cm up to the workspace's top (z 1.50). sweep_to_dustpan
 # draws its points from the sweeping layer, 2 mm to 25 cm above the table (the broom's
 # handle top is at 19 cm): without it the arms are about 88 % of the points that are not
 # background, and the dirt about 1 of the 256; with it (and the task's cloud starting 2 mm
 # above the table) ~5.5 of the 256 are on the dirt, 45 on the broom, 136 on the dustpan.
-TASK_CROP_HEIGHTS = {"sweep_to_dustpan": (0.002, 0.25)}
+TASK_CROP_HEIGHTS = {
+    **dict.fromkeys(ABOVE_TABLE_TASKS, (0.01, 0.75)),
+    "sweep_to_dustpan": (0.002, 0.25),
+}
 
 
 def known_tasks() -> tuple[str, ...]:
@@ -143,14 +147,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             num_inference_steps=0,  # 0: the model's
         )
     )
-    if task in ABOVE_TABLE_TASKS:
-        from envs_mjx.scene import TABLE_TOP_Z
-
-        # The table top is most of the cloud and says nothing about the objects to
-        # handle: draw the policy's points from above it (ABOVE_TABLE_TASKS).
-        c.data.crop_lo = (0.12, -0.60, TABLE_TOP_Z + 0.01)
-        c.data.crop_hi = (0.92, 0.60, 1.50)
     if task in TASK_CROP_HEIGHTS:
+        # The table top is most of the cloud and says nothing about the objects to
+        # handle: draw the policy's points from above it (TASK_CROP_HEIGHTS).
         from envs_mjx.scene import TABLE_TOP_Z
 
         lo, hi = TASK_CROP_HEIGHTS[task]
