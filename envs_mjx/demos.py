@@ -1,6 +1,7 @@
 """Scripted-expert demonstrations, generated in batches, stored as zarr.
 
-Layout (DESIGN.md §3; the replay-buffer layout of Diffusion Policy and DP3):
+Layout (DESIGN.md §3; the replay-buffer layout of Diffusion Policy and DP3, in zarr's
+on-disk format 2 so that their zarr-2 readers open it; ``ZARR_FORMAT``):
 
 ``data/<key>``: per-step arrays concatenated over all episodes along time,
   ``points (T, N, 3) f32``, ``colors (T, N, 3) uint8`` (0..255), ``segment
@@ -55,13 +56,22 @@ from envs_mjx.rollout import episode_keys, expert_policy, rollout_episodes
 __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "ZARR_FORMAT",
     "demo_lengths",
     "generate_demos",
+    "is_zarr_group",
     "read_demos",
 ]
 
 FORMAT_NAME = "ppi_jax.envs_mjx.demos"
 FORMAT_VERSION = 1
+# The zarr on-disk format stores are written in. Format 2 (``.zgroup`` / ``.zarray`` /
+# ``.zattrs``, blosc-compressed chunks) is what zarr-python 2 reads, and with it the
+# replay-buffer readers of Diffusion Policy and DP3 (zarr 2.12); zarr-python 3 reads and
+# writes it too. Stores in format 3 (``zarr.json``) are read as well.
+ZARR_FORMAT = 2
+# The file that marks a directory as a zarr group, per on-disk format.
+_GROUP_FILES = (".zgroup", "zarr.json")
 
 # Per-step info entries that are not stored per frame: the PRNG keys are dropped
 # by the rollout, the instruction is per episode (meta/instruction), the step
@@ -168,8 +178,13 @@ def _generation_attrs(env, seed: int, batch: int, settle_steps: int) -> dict[str
     }
 
 
+def is_zarr_group(path: str) -> bool:
+    """Whether ``path`` is a directory holding a zarr group's metadata (format 2 or 3)."""
+    return any(os.path.isfile(os.path.join(path, name)) for name in _GROUP_FILES)
+
+
 def _create_store(path: str, env, attrs: dict) -> zarr.Group:
-    root = zarr.open_group(path, mode="w-")
+    root = zarr.open_group(path, mode="w-", zarr_format=ZARR_FORMAT)
     data = root.create_group("data")
     for name, (shape, dtype) in _step_fields(env).items():
         chunks = (_chunk_rows(shape, dtype),) + shape
@@ -222,7 +237,7 @@ def _open_for_generation(path: str, env, attrs: dict, overwrite: bool) -> zarr.G
         settings, and ``overwrite`` is False.
     """
     if os.path.exists(path):
-        is_zarr = os.path.isfile(os.path.join(path, "zarr.json"))
+        is_zarr = is_zarr_group(path)
         if overwrite:
             if not is_zarr and not (os.path.isdir(path) and not os.listdir(path)):
                 raise FileExistsError(

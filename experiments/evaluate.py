@@ -110,16 +110,12 @@ def make_env(task: str, variant: str = DEFAULT_VARIANT, run_config=None, overrid
     than ``default`` is passed as the env config override ``variant=<name>``;
     ``overrides`` (a dict of env config keys, ``--env_set``) come last.
     """
-    from envs_mjx import registry
+    from envs_mjx import demos, registry
 
     env_config = None
     if run_config is not None:
         data_path = run_config.get("data", {}).get("path", "")
-        if (
-            task == run_config.get("task")
-            and data_path
-            and os.path.isfile(os.path.join(data_path, "zarr.json"))
-        ):
+        if task == run_config.get("task") and data_path and demos.is_zarr_group(data_path):
             from ppi_jax import data
 
             env_config = data.open_store(data_path)[1].get("env_config")

@@ -53,11 +53,7 @@ def check_args(args) -> None:
         value = getattr(args, name)
         if value is not None and value < lo:
             raise errors.ArgumentError(f"--{name} must be >= {lo}, got {value}")
-    if (
-        os.path.exists(args.out)
-        and not args.overwrite
-        and os.path.isfile(os.path.join(args.out, "zarr.json"))
-    ):
+    if os.path.exists(args.out) and not args.overwrite and demos.is_zarr_group(args.out):
         data.inspect_store(args.out)  # a damaged store to be extended: say so, by name
 
 

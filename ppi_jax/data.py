@@ -61,6 +61,9 @@ from ppi_jax import errors, labels, normalize, observation
 
 FORMAT_NAME = "ppi_jax.envs_mjx.demos"
 FORMAT_VERSION = 1
+# zarr on-disk format of the stores written here (``envs_mjx.demos.ZARR_FORMAT``); both
+# formats 2 and 3 are read.
+ZARR_FORMAT = 2
 CACHE_VERSION = 1
 REQUIRED_DATA = ("points", "colors", "segment", "proprio", "action", "joint_vel", "object_pose")
 NORMALIZER_MODES = ("data", "crop")
@@ -828,8 +831,10 @@ def write_synthetic_store(
     seed: int = 0,
     num_instructions: int = 2,
     arm_joints: int = 7,
+    zarr_format: int = ZARR_FORMAT,
 ) -> None:
-    """Writes a small store in the demonstration layout (tests and benchmarks).
+    """Writes a small store in the demonstration layout (tests and benchmarks), in zarr's
+    on-disk format ``zarr_format`` (2 or 3).
 
     Each episode: a ball (object 0, segment ``object_segment_id(0)``) at a random spot is carried up
     by the left hand along a straight line while rotating about z; the right
@@ -883,7 +888,7 @@ def write_synthetic_store(
         ):
             cols[name].append(value)
     dtypes = {"colors": np.uint8, "segment": np.int16}
-    root = zarr.open_group(path, mode="w")
+    root = zarr.open_group(path, mode="w", zarr_format=zarr_format)
     data = root.create_group("data")
     for name, values in cols.items():
         data.create_array(name, data=np.concatenate(values).astype(dtypes.get(name, np.float32)))

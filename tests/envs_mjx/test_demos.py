@@ -45,6 +45,30 @@ def assert_same_arrays(a: dict, b: dict) -> None:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
+def test_stores_are_written_in_zarr_format_2(env, tmp_path):
+    """The on-disk format zarr-python 2 reads (Diffusion Policy's and DP3's readers):
+    ``.zgroup`` / ``.zarray`` / ``.zattrs`` JSON, numpy dtype strings, blosc chunks."""
+    path = tmp_path / "toy.zarr"
+    generate(env, path, num_episodes=2)
+    assert demos.ZARR_FORMAT == 2 and demos.is_zarr_group(str(path))
+    files = {os.path.relpath(os.path.join(d, f), path) for d, _, fs in os.walk(path) for f in fs}
+    assert not [f for f in files if f.endswith("zarr.json")]
+    for group in ("", "data", "meta"):
+        with open(os.path.join(path, group, ".zgroup")) as f:
+            assert json.load(f) == {"zarr_format": 2}
+    with open(os.path.join(path, ".zattrs")) as f:
+        assert json.load(f)["format"] == demos.FORMAT_NAME
+    arrays = all_arrays(path)
+    for name, values in arrays.items():
+        with open(os.path.join(path, name, ".zarray")) as f:
+            meta = json.load(f)
+        assert meta["zarr_format"] == 2 and meta["compressor"]["id"] == "blosc", name
+        assert np.dtype(meta["dtype"]) == values.dtype, name
+        assert tuple(meta["shape"]) == values.shape, name
+        # Chunk files named the format-2 way: row-chunk indices joined by dots.
+        assert os.path.isfile(os.path.join(path, name, ".".join(["0"] * values.ndim))), name
+
+
 def test_demo_lengths_closed_form():
     lengths = demos.demo_lengths(np.array([-1, 0, 1, 5, 11]), settle_steps=3, max_steps=12)
     np.testing.assert_array_equal(lengths, [0, 0, 4, 8, 12])

@@ -91,20 +91,20 @@ def test_a_store_of_another_task_is_refused_before_training(tmp_path):
 
 def test_a_store_with_truncated_metadata_is_named(tmp_path):
     store = synthetic_store(tmp_path / "cut.zarr", task="lift_ball")
-    truncate(os.path.join(store, "zarr.json"))
+    truncate(os.path.join(store, ".zgroup"))
     proc = train_cli(tmp_path, f"--config.data.path={store}", f"--workdir={tmp_path / 'run'}")
     assert proc.returncode == 2, proc.stderr
     assert_one_error_line(proc.stderr, f"{store}: not a readable zarr store", "JSONDecodeError")
 
 
-@pytest.mark.parametrize("damage", ["truncated zarr.json", "zarr_format 4"])
+@pytest.mark.parametrize("damage", ["truncated .zgroup", "zarr_format 4"])
 def test_committed_episodes_names_a_store_it_cannot_read(tmp_path, damage):
     store = synthetic_store(tmp_path / "s.zarr")
     assert train_main.committed_episodes(store) == 4
-    meta = os.path.join(store, "zarr.json")
+    meta = os.path.join(store, ".zgroup")
     if damage == "zarr_format 4":
         with open(meta) as f:
-            text = f.read().replace('"zarr_format": 3', '"zarr_format": 4')
+            text = f.read().replace('"zarr_format": 2', '"zarr_format": 4')
         with open(meta, "w") as f:
             f.write(text)
     else:
@@ -250,7 +250,7 @@ def test_generate_demos_names_bad_arguments(tmp_path, capsys, extra, message):
 
 def test_generate_demos_names_a_damaged_store_to_extend(tmp_path, capsys):
     store = synthetic_store(tmp_path / "s.zarr", task="lift_ball")
-    os.remove(os.path.join(store, "data", "points", "c", "0", "0", "0"))
+    os.remove(os.path.join(store, "data", "points", "0.0.0"))
     assert generate_demos.main(["--task", "lift_ball", "--episodes", "8", "--out", store]) == 2
     assert_one_error_line(capsys.readouterr().err, store, "data/points lacks chunk file")
 

@@ -118,8 +118,8 @@ def test_short_array_is_corrupt(tmp_path):
 def test_garbled_chunk_is_corrupt(tmp_path):
     path = str(tmp_path / "garbled.zarr")
     data.write_synthetic_store(path, num_episodes=2, episode_len=T_EP, num_points=N_PTS)
-    chunk_dir = os.path.join(path, "data", "points", "c")
-    chunks = [os.path.join(r, f) for r, _, fs in os.walk(chunk_dir) for f in fs]
+    chunk_dir = os.path.join(path, "data", "points")
+    chunks = [os.path.join(chunk_dir, f) for f in os.listdir(chunk_dir) if not f.startswith(".")]
     assert chunks
     with open(chunks[0], "wb") as f:
         f.write(b"not a compressed chunk")

@@ -156,8 +156,8 @@ def test_a_missing_chunk_file_is_refused_not_read_as_zeros(tmp_path):
     path = _store(tmp_path)
     _rechunk(path, "points", T_EP)  # one chunk per episode
     before = data.read_store(path)["data"]["points"]
-    os.remove(os.path.join(path, "data", "points", "c", "1", "0", "0"))
-    expected = r"s\.zarr.*data/points lacks chunk file\(s\) c/1/0/0 within its 64 committed rows"
+    os.remove(os.path.join(path, "data", "points", "1.0.0"))
+    expected = r"s\.zarr.*data/points lacks chunk file\(s\) 1\.0\.0 within its 64 committed rows"
     with pytest.raises(errors.StoreError, match=expected):
         data.read_store(path)
     with pytest.raises(errors.StoreError, match="data/points lacks"):
@@ -167,7 +167,7 @@ def test_a_missing_chunk_file_is_refused_not_read_as_zeros(tmp_path):
 
 def test_a_missing_episode_ends_chunk_is_refused(tmp_path):
     path = _store(tmp_path)
-    os.remove(os.path.join(path, "meta", "episode_ends", "c", "0"))
+    os.remove(os.path.join(path, "meta", "episode_ends", "0"))
     with pytest.raises(errors.StoreError, match="meta/episode_ends lacks chunk file"):
         data.read_store(path)
 
@@ -189,13 +189,16 @@ def test_every_array_must_cover_the_committed_rows(tmp_path, name):
         data.read_store(path)
 
 
-@pytest.mark.parametrize("damage", ["truncated zarr.json", "zarr_format 4"])
-def test_unreadable_root_metadata_names_the_store(tmp_path, damage):
+@pytest.mark.parametrize(
+    "name, damage",
+    [(".zgroup", "truncated"), (".zgroup", "zarr_format 4"), (".zattrs", "truncated")],
+)
+def test_unreadable_root_metadata_names_the_store(tmp_path, name, damage):
     path = _store(tmp_path)
-    meta = os.path.join(path, "zarr.json")
+    meta = os.path.join(path, name)
     if damage == "zarr_format 4":
         with open(meta) as f:
-            text = f.read().replace('"zarr_format": 3', '"zarr_format": 4')
+            text = f.read().replace('"zarr_format": 2', '"zarr_format": 4')
         with open(meta, "w") as f:
             f.write(text)
     else:
@@ -203,6 +206,24 @@ def test_unreadable_root_metadata_names_the_store(tmp_path, damage):
     for read in (data.inspect_store, data.read_store):
         with pytest.raises(errors.StoreError, match=rf"{path}: not a readable zarr store"):
             read(path)
+
+
+def test_a_format_3_store_reads_like_its_format_2_copy(tmp_path):
+    """Stores are written in zarr format 2; those of format 3 (zarr.json) read the same."""
+    paths = {}
+    for fmt in (2, 3):
+        paths[fmt] = str(tmp_path / f"v{fmt}.zarr")
+        data.write_synthetic_store(paths[fmt], num_episodes=3, episode_len=T_EP, zarr_format=fmt)
+    assert os.path.isfile(os.path.join(paths[2], ".zgroup"))
+    assert os.path.isfile(os.path.join(paths[3], "zarr.json"))
+    stores = {fmt: data.read_store(path) for fmt, path in paths.items()}
+    assert data.store_identity(stores[2]) == data.store_identity(stores[3])
+    for group in ("data", "meta"):
+        assert sorted(stores[2][group]) == sorted(stores[3][group])
+        for key, values in stores[2][group].items():
+            other = stores[3][group][key]
+            assert values.dtype == other.dtype, key
+            np.testing.assert_array_equal(values, other, err_msg=key)
 
 
 def test_store_identity_tells_an_extended_store_apart(tmp_path):
