@@ -9,8 +9,8 @@ Loads the policy of ``--workdir`` (``ppi_jax.policy.load_policy``), or with
 ``--random_init`` freshly initialises the model the trainer would train for
 ``--task``/``--preset``/``--variant`` (``experiments/configs/ppi.py``; its
 normaliser fitted to the observation), resets the task env with ``--seed``
-(``experiments.evaluate.make_env``) and builds the policy input the way the
-closed-loop evaluation does (``experiments.policy_adapter``). The policy then
+(``experiments.bridge.make_env``) and builds the policy input the way the
+closed-loop evaluation does (``experiments.bridge.adapter``). The policy then
 samples its keyposes / actions once, these are noised to denoising step
 ``--step`` and the denoiser runs once more with its attention weights recorded
 (``ppi_jax.attention_maps``); with ``--from_noise`` the noisy poses are pure
@@ -63,8 +63,8 @@ def random_init_config(task: str, preset: str, variant: str):
 
 
 def observe(env, cfg, run_config, key) -> dict:
-    """The policy input at the env's reset: a batch of one (``policy_adapter``)."""
-    from experiments import policy_adapter
+    """The policy input at the env's reset: a batch of one (``bridge.adapter``)."""
+    from experiments import bridge
     from ppi_jax import observation
     from ppi_jax.data import input_crop
 
@@ -77,7 +77,7 @@ def observe(env, cfg, run_config, key) -> dict:
         queries = observation.first_frame_queries(
             query_key, state.obs, env.tracked_object, int(cfg.num_query)
         )
-        return policy_adapter.observation(state, queries, cfg, obs_key, crop)
+        return bridge.adapter.observation(state, queries, cfg, obs_key, crop)
 
     return reset_and_observe(key)
 
@@ -95,7 +95,7 @@ def random_policy(cfg, obs: dict, key):
 
 def run(args, log=print) -> tuple[str, dict]:
     """Writes the figure of ``args`` (``build_parser``); returns (its path, the maps)."""
-    from experiments import evaluate
+    from experiments import bridge
     from ppi_jax import attention_maps as maps
     from ppi_jax import policy as policy_lib
 
@@ -103,7 +103,7 @@ def run(args, log=print) -> tuple[str, dict]:
         raise ValueError("give --workdir (a training run) or --random_init")
     if not args.out and not args.workdir:
         raise ValueError("--random_init without --workdir needs --out")
-    run_config = evaluate.load_run_config(args.workdir) if args.workdir else None
+    run_config = bridge.load_run_config(args.workdir) if args.workdir else None
     task = args.task or (run_config.get("task") if run_config is not None else None)
     task = task or DEFAULT_TASK
     if args.random_init:
@@ -114,7 +114,7 @@ def run(args, log=print) -> tuple[str, dict]:
         cfg = policy.config
     key = jax.random.PRNGKey(args.seed)
     obs_key, init_key, sample_key, noise_key = jax.random.split(key, 4)
-    env = evaluate.make_env(task, run_config=run_config)
+    env = bridge.make_env(task, run_config=run_config)
     obs = observe(env, cfg, run_config, obs_key)
     if args.random_init:
         policy, params = random_policy(cfg, obs, init_key)

@@ -348,22 +348,21 @@ def scene_seed(config) -> int:
 
 def evaluate_scenes(config, workdir: str, scene_variants, episodes: int, log=print) -> dict:
     """Success of the cell's policy on each generalisation scene (``envs_mjx.variants``)."""
-    from experiments import evaluate as harness
-    from experiments import train as trainer
+    from experiments import bridge
     from ppi_jax.evaluation import keyframe_rule
 
     e, out = config.eval, {}
-    loaded = harness.load_ppi_policy(workdir, which=e.which, ema=e.ema)
+    loaded = bridge.load_ppi_policy(workdir, which=e.which, ema=e.ema)
     for variant in scene_variants:
-        env = harness.make_env(config.task, variant, run_config=config)
-        policy, params = harness.ppi_policy(
+        env = bridge.make_env(config.task, variant, run_config=config)
+        policy, params = bridge.ppi_policy(
             workdir, env, config, sampler=e.sampler or None,
             steps=e.num_inference_steps or None, loaded=loaded,
         )  # fmt: skip
-        result = harness.evaluate_policy(
+        result = bridge.evaluate_policy(
             env, policy, params, num_episodes=episodes,
             max_steps=e.max_steps or env.max_episode_steps, replan_every=e.replan_every,
-            seed=scene_seed(config), batch_size=trainer.eval_batch_size(episodes),
+            seed=scene_seed(config), batch_size=bridge.default_batch_size(episodes),
             settle_steps=config.demos.settle_steps, rule=keyframe_rule(config.data),
         )  # fmt: skip
         out[variant] = {**eval_fields(result["summary"]), "seed": scene_seed(config),

@@ -190,43 +190,33 @@ def ensure_demos(config, env=None, log=print) -> None:
 
 def eval_env(config):
     """The env the demonstrations were made in (the store's env_config), or the task default."""
-    from experiments import evaluate as harness
+    from experiments import bridge
 
-    return harness.make_env(config.task, run_config=config)
-
-
-# Episodes per jitted rollout at most: CPU rollouts stay <= 64 (README, Known issues).
-MAX_EVAL_BATCH = 64
-
-
-def eval_batch_size(num_episodes: int) -> int:
-    """Episodes per batch: the fewest batches of <= MAX_EVAL_BATCH, evenly filled
-    (64 -> one batch of 64, 200 -> four of 50), so no batch is mostly padding."""
-    batches = math.ceil(num_episodes / MAX_EVAL_BATCH)
-    return math.ceil(num_episodes / batches)
+    return bridge.make_env(config.task, run_config=config)
 
 
 def evaluate(config, workdir: str, env=None, log=print) -> dict:
     """Closed-loop success of the policy in ``workdir``; writes ``workdir/eval.json``.
 
     The same code path as ``python -m experiments.evaluate`` (``evaluate_policy``),
-    in batches of :func:`eval_batch_size`; besides the success rate the report has
+    in batches of ``bridge.default_batch_size``; besides the success rate the report has
     the harness's steps to success, interface errors and hand-table contacts, and
     under ``summary`` the harness's whole summary.
     """
-    from experiments import evaluate as harness
+    from experiments import bridge
     from ppi_jax.evaluation import keyframe_rule
 
     e = config.eval
     env = env or eval_env(config)
-    rollout_policy, params = harness.ppi_policy(
+    rollout_policy, params = bridge.ppi_policy(
         workdir, env, config, which=e.which, ema=e.ema, sampler=e.sampler or None,
         steps=e.num_inference_steps or None,
     )  # fmt: skip
     max_steps = e.max_steps or env.max_episode_steps
-    result = harness.evaluate_policy(
+    result = bridge.evaluate_policy(
         env, rollout_policy, params, num_episodes=e.num_episodes, max_steps=max_steps,
-        replan_every=e.replan_every, seed=e.seed, batch_size=eval_batch_size(e.num_episodes),
+        replan_every=e.replan_every, seed=e.seed,
+        batch_size=bridge.default_batch_size(e.num_episodes),
         settle_steps=config.demos.settle_steps, rule=keyframe_rule(config.data),
     )  # fmt: skip
     summary, wall = result["summary"], result["wall_s"]
@@ -263,13 +253,12 @@ TRAIN_EVAL_SEED_OFFSET = 7919
 def success_evaluator(config, env=None):
     """``evaluate(policy, params, step)`` for ``train_and_evaluate``: closed-loop success.
 
-    Runs ``config.eval.train_episodes`` episodes through the harness of
-    ``experiments.evaluate`` (one jitted rollout, compiled once and reused at
+    Runs ``config.eval.train_episodes`` episodes through the harness
+    (``experiments.bridge``: one jitted rollout, compiled once and reused at
     every evaluation) and returns ``success_rate``, ``final_success_rate``,
     ``episodes`` and ``eval_s``.
     """
-    from experiments import evaluate as harness
-    from experiments import policy_adapter
+    from experiments import bridge
     from ppi_jax.data import input_crop
     from ppi_jax.evaluation import keyframe_rule
 
@@ -281,11 +270,11 @@ def success_evaluator(config, env=None):
         del step
         if cache.get("source") is not policy:
             cache["source"] = policy
-            cache["policy"] = policy_adapter.make_rollout_policy(
+            cache["policy"] = bridge.adapter.make_rollout_policy(
                 policy, env.tracked_object, crop=input_crop(config.data),
                 sampler=e.sampler or None, steps=e.num_inference_steps or None,
             )  # fmt: skip
-        result = harness.evaluate_policy(
+        result = bridge.evaluate_policy(
             env, cache["policy"], params, num_episodes=e.train_episodes,
             max_steps=e.max_steps or env.max_episode_steps, replan_every=e.replan_every,
             seed=e.seed + TRAIN_EVAL_SEED_OFFSET, batch_size=e.train_episodes,

@@ -6,7 +6,7 @@
 For each scene (``envs_mjx.variants``), ``--episodes`` reset states are observed the
 way a trained ``cpu``-preset policy observes them (its crop box and point count from
 ``experiments/configs/ppi.py``, the rollout adapter's subsampling,
-``experiments.policy_adapter.observation``), and the table reports, averaged over the
+``experiments.bridge.adapter.observation``), and the table reports, averaged over the
 episodes: the share of the policy's points on the tracked object, on the other
 objects, on the arms and on the background (table, scenery and any distractors:
 distractors are background in the segmentation), and the mean colour feature of the
@@ -36,14 +36,13 @@ def scene_points(task: str, variant: str, episodes: int, seed: int = 0) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from experiments import evaluate as harness
-    from experiments import policy_adapter
+    from experiments import bridge
     from experiments.configs import ppi as ppi_configs
     from ppi_jax import observation
     from ppi_jax.data import input_crop
 
     config = ppi_configs.get_config(f"{task},cpu")
-    env = harness.make_env(task, variant, run_config=config)
+    env = bridge.make_env(task, variant, run_config=config)
     cfg, crop = config.model, input_crop(config.data)
     tracked = observation.object_segment_id(env.tracked_object)
 
@@ -51,7 +50,7 @@ def scene_points(task: str, variant: str, episodes: int, seed: int = 0) -> dict:
         reset_key, obs_key = jax.random.split(key)
         state = env.reset(reset_key)
         queries = state.obs["points"][: cfg.num_query]
-        obs = policy_adapter.observation(state, queries, cfg, obs_key, crop=crop)
+        obs = bridge.adapter.observation(state, queries, cfg, obs_key, crop=crop)
         # The adapter's own draw of points, repeated to read their segment ids.
         points = state.obs["points"]
         idx = observation.sample_points(

@@ -15,12 +15,12 @@ The model is the one the trainer builds for ``TASK,PRESET`` (experiments/configs
 colour features, one-hot language) with randomly initialised parameters and a
 normaliser fitted to the reset point clouds of the benchmark's episodes: success is
 irrelevant here, only speed. No checkpoint is read. The env is the one
-``experiments.evaluate`` would build for such a run (the cloud size the model needs).
+``experiments.bridge.make_env`` would build for such a run (the cloud size the model needs).
 
 End to end: ``--num_episodes`` episodes of ``--max_steps`` steps (default: the task's
-episode limit) through ``experiments.evaluate.evaluate_policy``, the code path of
+episode limit) through ``experiments.bridge.evaluate_policy``, the code path of
 ``python -m experiments.evaluate``: ``envs_mjx.rollout.rollout_episodes`` with the PPI
-policy adapter (experiments/policy_adapter.py), one jitted program for reset, every
+policy adapter (``experiments.bridge.adapter``), one jitted program for reset, every
 policy call and every env step of ``--batch_size`` episodes, the per-step
 ground-truth log and the host-side scoring included. One batch is run first to
 compile; its time minus a steady batch's is the compile time (XLA's own compile
@@ -66,7 +66,7 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from experiments import evaluate, policy_adapter
+from experiments import bridge
 from experiments.bench import common
 from experiments.configs import ppi as ppi_configs
 from ppi_jax import normalize, observation
@@ -79,7 +79,7 @@ PRESETS = {
     "cpu": ("ddim", 10, 10),
 }
 TARGET_EPISODES, TARGET_MINUTES = 1000, 10.0  # paper preset, one H100
-CPU_BATCH, ACCELERATOR_BATCH = evaluate.DEFAULT_BATCH_SIZE, 64
+CPU_BATCH, ACCELERATOR_BATCH = bridge.DEFAULT_BATCH_SIZE, 64
 
 
 class XlaCompileClock:
@@ -164,7 +164,7 @@ def check_render_matches(render: Callable, states) -> None:
 def fitted_normalizer(cfg, states, crop) -> normalize.Normalizer:
     """``normalize.fit`` on the (cropped) reset clouds and hand positions of ``states``."""
     points = np.asarray(states.obs["points"]).reshape(-1, 3)
-    colors = np.asarray(policy_adapter.quantise_colors(states.obs["colors"])).reshape(-1, 3)
+    colors = np.asarray(bridge.adapter.quantise_colors(states.obs["colors"])).reshape(-1, 3)
     if crop is not None:
         keep = observation.crop_mask(points, crop, xp=np)
         if keep.any():
@@ -271,7 +271,7 @@ def bench_preset(preset: str, args, envs: dict) -> dict:
     # compiled components (their compile times are reported again in each row).
     env_key = (args.task, int(config.demos.num_points), config.data.path, batch)
     if env_key not in envs:
-        env = evaluate.make_env(args.task, run_config=config)
+        env = bridge.make_env(args.task, run_config=config)
         states = common.reset_states(env, jax.random.PRNGKey(args.seed), batch)
         envs[env_key] = (env, states, compile_env_components(env, states))
     env, states, compiled_env = envs[env_key]
@@ -286,7 +286,7 @@ def bench_preset(preset: str, args, envs: dict) -> dict:
     example = policy_lib.example_batch(cfg, 1, jax.random.PRNGKey(1), with_targets=False)
     params = jax.jit(pol.init)(jax.random.PRNGKey(args.seed), example)
     num_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
-    rollout_policy, params = evaluate.ppi_policy(
+    rollout_policy, params = bridge.ppi_policy(
         "", env, config, sampler=sampler, steps=steps, loaded=(pol, params)
     )
 
@@ -295,7 +295,7 @@ def bench_preset(preset: str, args, envs: dict) -> dict:
     )
 
     def evaluate_episodes(num_episodes: int) -> dict:
-        return evaluate.evaluate_policy(
+        return bridge.evaluate_policy(
             env, rollout_policy, params, num_episodes=num_episodes, max_steps=max_steps,
             replan_every=replan_every, seed=args.seed, batch_size=batch,
         )  # fmt: skip

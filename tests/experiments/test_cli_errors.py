@@ -28,7 +28,7 @@ from test_evaluate import tiny_run_config  # noqa: E402
 from test_rollout import make_toy_env  # noqa: E402
 
 from envs_mjx.rollout import Policy, expert_policy  # noqa: E402
-from experiments import evaluate, generate_demos, policy_adapter  # noqa: E402
+from experiments import bridge, evaluate, generate_demos  # noqa: E402
 from experiments import train as train_main  # noqa: E402
 from experiments.configs import ppi  # noqa: E402
 from ppi_jax import checkpoint, data, errors, train  # noqa: E402
@@ -256,9 +256,9 @@ def test_generate_demos_names_a_damaged_store_to_extend(tmp_path, capsys):
 
 
 # ------------------------------------------------------------ evaluation promises
-def test_the_default_batch_size_is_the_trainers(patched_env, tmp_path):
-    for n in (1, 2, 63, 64, 65, 100, 200, 1000):
-        assert evaluate.default_batch_size(n) == train_main.eval_batch_size(n), n
+def test_the_default_batch_size_is_the_fewest_even_batches(patched_env, tmp_path):
+    sizes = [bridge.default_batch_size(n) for n in (1, 2, 63, 64, 65, 100, 200, 1000)]
+    assert sizes == [1, 2, 63, 64, 33, 50, 50, 63]
     flags = ["--policy", "expert", "--tasks", "lift_ball", "--num_episodes", "70", "--out",
              str(tmp_path), "--no_progress"]  # fmt: skip
     assert evaluate.main(flags) == 0
@@ -272,14 +272,14 @@ def test_episode_scenes_do_not_depend_on_the_batch_size(toy_env):
     batch size and seed repeat exactly."""
     expert = expert_policy(toy_env)
     runs = {
-        size: evaluate.evaluate_policy(toy_env, expert, None, num_episodes=3,
+        size: bridge.evaluate_policy(toy_env, expert, None, num_episodes=3,
                                        max_steps=EPISODE_STEPS, replan_every=4, seed=5,
                                        batch_size=size)["episodes"]
         for size in (1, 2)
     }  # fmt: skip
     for name in ("success", "steps_to_success", "final_success", "table_contacts"):
         np.testing.assert_array_equal(runs[1][name], runs[2][name], err_msg=name)
-    again = evaluate.evaluate_policy(toy_env, expert, None, num_episodes=3,
+    again = bridge.evaluate_policy(toy_env, expert, None, num_episodes=3,
                                      max_steps=EPISODE_STEPS, replan_every=4, seed=5,
                                      batch_size=2)["episodes"]  # fmt: skip
     for name, values in runs[2].items():
@@ -304,7 +304,7 @@ def flagging_expert(env, bad_episode_ball_x: float) -> Policy:
 
 def test_the_harness_counts_policy_calls_with_non_finite_inputs(toy_env):
     with pytest.warns(UserWarning, match=r"policy call\(s\) in \d+ of 6 episode\(s\) had NaN"):
-        out = evaluate.evaluate_policy(toy_env, flagging_expert(toy_env, 0.0), None,
+        out = bridge.evaluate_policy(toy_env, flagging_expert(toy_env, 0.0), None,
                                        num_episodes=6, max_steps=EPISODE_STEPS, replan_every=4,
                                        seed=0, batch_size=3)  # fmt: skip
     calls = out["episodes"]["nonfinite_input_calls"]
@@ -320,7 +320,7 @@ def test_the_adapter_flags_non_finite_inputs_inside_jit(toy_env):
     params = jax.jit(pol.init)(
         jax.random.PRNGKey(0), policy_lib.example_batch(cfg, 1, with_targets=False)
     )
-    adapter = policy_adapter.make_rollout_policy(pol, toy_env.tracked_object)
+    adapter = bridge.adapter.make_rollout_policy(pol, toy_env.tracked_object)
     state = toy_env.reset(jax.random.PRNGKey(0))
     carry = adapter.init(params, state, jax.random.PRNGKey(1))
     assert bool(carry["inputs_finite"])

@@ -29,7 +29,7 @@ from envs_mjx import metrics as env_metrics  # noqa: E402
 from envs_mjx import video  # noqa: E402
 from envs_mjx.camera import CameraSpec  # noqa: E402
 from envs_mjx.rollout import Policy, episode_keys, expert_policy, rollout_episodes  # noqa: E402
-from experiments import evaluate  # noqa: E402
+from experiments import bridge, evaluate  # noqa: E402
 from experiments.configs import ppi  # noqa: E402
 from ppi_jax import checkpoint, presets  # noqa: E402
 from ppi_jax import policy as policy_lib  # noqa: E402
@@ -77,7 +77,7 @@ def toy_env():
 def patched_env(monkeypatch, toy_env):
     calls = []
 
-    def make_env(task, variant=evaluate.DEFAULT_VARIANT, run_config=None, overrides=None):
+    def make_env(task, variant=bridge.DEFAULT_VARIANT, run_config=None, overrides=None):
         calls.append((task, variant))
         return toy_env
 
@@ -139,7 +139,7 @@ def test_same_seed_same_episodes_other_seed_others(ppi_runs):
 def test_expert_through_the_harness_matches_rollout_episodes(toy_env):
     """Padding the last batch and slicing keys on the host change nothing."""
     expert = expert_policy(toy_env)
-    out = evaluate.evaluate_policy(
+    out = bridge.evaluate_policy(
         toy_env, expert, None, num_episodes=5, max_steps=EPISODE_STEPS, replan_every=5,
         seed=3, batch_size=2,
     )  # fmt: skip
@@ -164,7 +164,7 @@ def test_expert_cli_needs_no_workdir(patched_env, tmp_path, capsys):
     assert patched_env == [("lift_ball", "default")]
     report = read_report(tmp_path)
     assert report["policy"] == "expert" and report["checkpoint"] is None
-    assert report["replan_every"] == evaluate.DEFAULT_REPLAN_EVERY
+    assert report["replan_every"] == bridge.DEFAULT_REPLAN_EVERY
     assert report["summary"]["num_episodes"] == 4
     table = capsys.readouterr().out
     assert "success % [95% CI]" in table and "lift_ball" in table and "n/a" in table
@@ -175,8 +175,8 @@ def test_variants_are_env_config_overrides(monkeypatch):
 
     seen = []
     monkeypatch.setattr(registry, "load", lambda name, config=None, **kw: seen.append(kw))
-    evaluate.make_env("lift_ball")
-    evaluate.make_env("lift_ball", "unseen_colours")
+    bridge.make_env("lift_ball")
+    bridge.make_env("lift_ball", "unseen_colours")
     assert seen == [{}, {"variant": "unseen_colours"}]
     assert evaluate.report_name("lift_ball", "default") == "lift_ball"
     assert evaluate.report_name("lift_ball", "unseen_colours") == "lift_ball-unseen_colours"
@@ -310,7 +310,7 @@ def predicting_expert(env) -> Policy:
 
 def test_recordings_carry_the_first_episodes_and_their_predictions(filmed_env, monkeypatch):
     steps = 6
-    out = evaluate.evaluate_policy(
+    out = bridge.evaluate_policy(
         filmed_env, predicting_expert(filmed_env), None, num_episodes=3, max_steps=steps,
         replan_every=3, seed=1, batch_size=2, record=3,
     )  # fmt: skip
@@ -335,7 +335,7 @@ def test_recordings_carry_the_first_episodes_and_their_predictions(filmed_env, m
     written = {}
     monkeypatch.setattr(video, "write_video", lambda path, frames, fps: written.update(
         {path: (np.array(frames), fps)}))  # fmt: skip
-    evaluate.write_videos(filmed_env, recordings[:1], ["v.gif"], size=(40, 30), log=lambda m: 0)
+    bridge.write_videos(filmed_env, recordings[:1], ["v.gif"], size=(40, 30), log=lambda m: 0)
     frames, fps = written["v.gif"]
     assert frames.shape == (steps, 30, 40, 3) and fps == pytest.approx(10.0)
     # Frame 0: the pointflow (first keyframe: yellow) on the ball; every frame: both arms'
@@ -373,7 +373,7 @@ def test_expert_through_the_harness_reproduces_rollout_on_lift_ball():
 
     env = registry.load("lift_ball", num_points=64)
     expert, steps = expert_policy(env), env.max_episode_steps
-    out = evaluate.evaluate_policy(
+    out = bridge.evaluate_policy(
         env, expert, None, num_episodes=3, max_steps=steps, replan_every=10, seed=2024,
         batch_size=2,
     )  # fmt: skip

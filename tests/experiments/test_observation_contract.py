@@ -5,7 +5,7 @@ config's cloud size and crop box) go both ways:
 
 - training: written by envs_mjx.demos' store writer, read back by ``ppi_jax.data``, with
   query points from its labels and inputs from ``make_batch`` (numpy generator);
-- rollout: the env state itself through ``experiments.policy_adapter`` (``init`` for the
+- rollout: the env state itself through ``experiments.bridge.adapter`` (``init`` for the
   query points, ``act`` for the observation, both jitted, with the crop box ``evaluate``
   passes; jax keys).
 
@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 from envs_mjx import demos, registry, scene
-from experiments import policy_adapter
+from experiments.bridge import adapter
 from experiments.configs import ppi
 from ppi_jax import data, labels, observation, presets
 from ppi_jax import policy as policy_lib
@@ -110,7 +110,7 @@ def adapter_inputs(env, config, state, key):
     cfg.num_query = MANY_QUERIES
     seen = {}
     crop = data.input_crop(config.data)
-    rollout_policy = policy_adapter.make_rollout_policy(
+    rollout_policy = adapter.make_rollout_policy(
         stub_policy(cfg, seen), env.tracked_object, crop=crop
     )
     init_key, act_key = jax.random.split(key)
@@ -232,7 +232,7 @@ def test_colour_features_agree_for_every_colour():
     train = observation.color_features(stored, xp=np)  # what make_batch computes
     # The training features of every stored result: the byte / 255 in numpy.
     np.testing.assert_array_equal(train, stored.astype(np.float32) / np.float32(255.0))
-    rollout = np.asarray(jax.jit(policy_adapter.quantise_colors)(jnp.asarray(colors)))
+    rollout = np.asarray(jax.jit(adapter.quantise_colors)(jnp.asarray(colors)))
     diff = np.abs(train - rollout)
     assert diff.max() == 0.0, (
         f"features differ by up to {diff.max():.3g} ({int((diff > 0).sum())} of {diff.size}); "
@@ -280,7 +280,7 @@ def test_query_point_draw_rules_agree(visible, nq):
     ]).astype(int)  # fmt: skip
     cfg = presets.model_config("cpu")
     cfg.num_query = nq
-    init = policy_adapter.make_rollout_policy(stub_policy(cfg, {}), tracked).init
+    init = adapter.make_rollout_policy(stub_policy(cfg, {}), tracked).init
     state = types.SimpleNamespace(obs={"points": jnp.asarray(points), "segment": segment})
     keys = jax.random.split(jax.random.PRNGKey(0), reps)
     queries = jax.jit(jax.vmap(lambda k: init(None, state, k)["query_points"]))(keys)
@@ -304,7 +304,7 @@ def test_point_subsample_rules_agree(num_valid, k):
     cfg = presets.model_config("cpu")
     cfg.num_points = k
     keys = jax.random.split(jax.random.PRNGKey(0), reps)
-    drawn = jax.jit(jax.vmap(lambda key: policy_adapter.observation(state, queries, cfg, key, crop)[
+    drawn = jax.jit(jax.vmap(lambda key: adapter.observation(state, queries, cfg, key, crop)[
         "points"][0, :, 0]))(keys)  # fmt: skip
     rollout = np.asarray(drawn).astype(int)
     candidates = list(range(2, 2 + num_valid))

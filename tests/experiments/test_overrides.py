@@ -4,7 +4,7 @@ import argparse
 
 import pytest
 
-from experiments import evaluate
+from experiments import bridge, evaluate
 from experiments.bench import env as bench_env
 from experiments.overrides import parse_override
 
@@ -28,4 +28,4 @@ def test_tools_collect_repeated_overrides():
 
 def test_an_unknown_env_key_is_refused_by_name():
     with pytest.raises(ValueError, match="unknown config key 'no_such_key'"):
-        evaluate.make_env("lift_ball", overrides={"no_such_key": 1})
+        bridge.make_env("lift_ball", overrides={"no_such_key": 1})

@@ -17,8 +17,8 @@ import pytest
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "envs_mjx"))
 from test_rollout import make_toy_env  # noqa: E402
 
-from experiments import policy_adapter  # noqa: E402
 from experiments import train as train_main  # noqa: E402
+from experiments.bridge import adapter  # noqa: E402
 from experiments.configs import ppi  # noqa: E402
 from ppi_jax import presets, train  # noqa: E402
 
@@ -96,7 +96,7 @@ def test_adapter_builds_training_shaped_observations():
     for p in np.asarray(q):  # every query point is a point of the tracked object
         assert np.min(np.linalg.norm(object_points - p, axis=-1)) < 1e-7
     assert len({tuple(p) for p in np.asarray(q).round(6)}) == 8  # distinct (12 available)
-    obs = policy_adapter.observation(state, q, cfg, jax.random.PRNGKey(2))
+    obs = adapter.observation(state, q, cfg, jax.random.PRNGKey(2))
     assert policy_lib.check_batch(cfg, obs, with_targets=False) == 1
     lang = np.zeros(cfg.lang_dim)
     lang[int(state.info["instruction"])] = 1
@@ -105,10 +105,10 @@ def test_adapter_builds_training_shaped_observations():
     np.testing.assert_allclose(feats * 255, np.round(feats * 255), atol=1e-4)  # 8-bit colours
     # With a crop box every observed point lies inside it.
     lo, hi = points.min(0), np.median(points, 0)
-    cropped = policy_adapter.observation(state, q, cfg, jax.random.PRNGKey(3), crop=(lo, hi))
+    cropped = adapter.observation(state, q, cfg, jax.random.PRNGKey(3), crop=(lo, hi))
     assert np.all((cropped["points"][0] >= lo) & (cropped["points"][0] <= hi))
     chunk = np.arange(2 * 6 * 8, dtype=np.float32).reshape(1, 2, 6, 8)
-    actions = np.asarray(policy_adapter.chunk_to_env_actions(chunk))
+    actions = np.asarray(adapter.chunk_to_env_actions(chunk))
     assert actions.shape == (5, 2, 8)
     np.testing.assert_array_equal(actions[0], chunk[0, :, 1])  # index 0 (current pose) dropped
 

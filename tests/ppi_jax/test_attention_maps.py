@@ -300,7 +300,7 @@ def test_cli_random_init_writes_the_figure(monkeypatch, tmp_path, capsys):
     from test_rollout import make_toy_env
 
     from experiments import attention_maps as cli
-    from experiments import evaluate
+    from experiments import bridge
 
     cfg = micro_config("keyframe")
     real_config = cli.random_init_config
@@ -312,7 +312,7 @@ def test_cli_random_init_writes_the_figure(monkeypatch, tmp_path, capsys):
 
     monkeypatch.setattr(cli, "random_init_config", micro_run_config)
     toy = make_toy_env(num_points=cfg.num_points + 8)
-    monkeypatch.setattr(evaluate, "make_env", lambda task, variant="default", run_config=None: toy)
+    monkeypatch.setattr(bridge, "make_env", lambda task, variant="default", run_config=None: toy)
     out = tmp_path / "fig" / "attention.png"
     flags = ["--task", "push_box", "--preset", "cpu", "--variant", "keyframe", "--random_init",
              "--seed", "1", "--step", "3", "--view", "top", "--out", str(out)]  # fmt: skip

@@ -1,8 +1,8 @@
 """experiments.bench.eval: the report's fields and arithmetic, through ``main([...])``.
 
 The fast test runs the ``cpu`` preset through the real harness (trainer config,
-policy adapter, ``evaluate.evaluate_policy``, component timings) on the pure-JAX
-toy env of tests/envs_mjx/test_rollout.py: ``evaluate.make_env`` is patched, and so
+policy adapter, ``bridge.evaluate_policy``, component timings) on the pure-JAX
+toy env of tests/envs_mjx/test_rollout.py: ``bridge.make_env`` is patched, and so
 is ``bench_eval.env_components`` (the toy env has no MJX model to ray-cast), so
 nothing compiles MJX physics; the ``tiny`` model stands in for the preset's to keep
 its two compilations (rollout, policy component) short. The same command
@@ -24,7 +24,7 @@ import pytest
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "envs_mjx"))
 from test_rollout import make_toy_env  # noqa: E402
 
-from experiments import evaluate  # noqa: E402
+from experiments import bridge  # noqa: E402
 from experiments.bench import eval as bench_eval  # noqa: E402
 from ppi_jax import presets  # noqa: E402
 
@@ -105,7 +105,7 @@ def check_report(results: dict, num_episodes: int, max_steps: int, batch: int,
 def use_toy_env() -> None:
     """Patches ``bench_eval`` to run on the toy env with the shrunk model (a process's life)."""
     toy = make_toy_env(num_points=48, max_episode_steps=MAX_STEPS)
-    evaluate.make_env = lambda task, variant="default", run_config=None: toy
+    bridge.make_env = lambda task, variant="default", run_config=None: toy
     bench_eval.env_components = toy_components
     bench_eval.preset_config = tiny_preset_config
 

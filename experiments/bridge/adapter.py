@@ -21,7 +21,7 @@ latest call, ``keyposes (2, K, 8)`` and ``pointflow (K, Nq, 3)`` (the ones the
 model's variant predicts; zeros before the first call), and ``inputs_finite ()``
 bool, False when that call's observation held a NaN or inf (``policy.sample``
 flags it inside the jitted rollout; its actions are then NaN). The rollout's
-``carry_log`` thus records every prediction for ``experiments.evaluate`` to
+``carry_log`` thus records every prediction for the harness (``bridge.harness``) to
 score against the simulator's ground truth, and every non-finite input for it
 to count.
 """
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs_mjx.rollout import Policy as RolloutPolicy
 from ppi_jax import observation as contract
@@ -112,3 +113,19 @@ def make_rollout_policy(
         return chunk_to_env_actions(out["actions"]), carry
 
     return RolloutPolicy(init=init, act=act)
+
+
+def interface_predictions(carry) -> dict | None:
+    """Query points and predicted interfaces from a logged policy carry, None if absent.
+
+    ``carry``: the ``carry_log["carry"]`` of a rollout, (E, P, ...) leaves; the PPI
+    adapter's carry is a dict with ``query_points`` and the predicted ``keyposes`` /
+    ``pointflow`` (this module); the expert's is its plan.
+    """
+    if not isinstance(carry, dict) or "query_points" not in carry:
+        return None
+    return {
+        "query_points": np.asarray(carry["query_points"][:, 0]),  # fixed at reset
+        "keyposes": None if "keyposes" not in carry else np.asarray(carry["keyposes"]),
+        "pointflow": None if "pointflow" not in carry else np.asarray(carry["pointflow"]),
+    }
