@@ -24,3 +24,21 @@ def parse_value(text: str) -> object:
         return json.loads(text)
     except json.JSONDecodeError:
         return text
+
+
+def set_config_value(config, key: str, value) -> None:
+    """``config.<dotted key> = value``; ValueError for a key the config does not have or a
+    value of the wrong type (``--set train.color_max_hue=3.14``)."""
+    *parents, leaf = key.split(".")
+    node = config
+    for i, part in enumerate(parents):
+        if part not in node or not hasattr(node[part], "keys"):
+            section = ".".join(parents[: i + 1])
+            raise ValueError(f"--set {key}: the config has no section {section!r}")
+        node = node[part]
+    if leaf not in node:
+        raise ValueError(f"--set {key}: the config has no key {key!r}")
+    try:
+        node[leaf] = value
+    except TypeError as error:
+        raise ValueError(f"--set {key}={value!r}: {error}") from None

@@ -38,7 +38,7 @@ import time
 import traceback
 from typing import NamedTuple
 
-from experiments.overrides import parse_override
+from experiments.overrides import parse_override, set_config_value
 from ppi_jax import errors
 
 RESULTS_DIR = "results"
@@ -162,24 +162,6 @@ def cell_config(cell: Cell, episodes: int):
         set_config_value(config, key, value)
     config.lock()
     return config
-
-
-def set_config_value(config, key: str, value) -> None:
-    """``config.<dotted key> = value``; ValueError for a key the config does not have or a
-    value of the wrong type (``--set train.color_max_hue=3.14``)."""
-    *parents, leaf = key.split(".")
-    node = config
-    for i, part in enumerate(parents):
-        if part not in node or not hasattr(node[part], "keys"):
-            section = ".".join(parents[: i + 1])
-            raise ValueError(f"--set {key}: the config has no section {section!r}")
-        node = node[part]
-    if leaf not in node:
-        raise ValueError(f"--set {key}: the config has no key {key!r}")
-    try:
-        node[leaf] = value
-    except TypeError as error:
-        raise ValueError(f"--set {key}={value!r}: {error}") from None
 
 
 def config_hash(config) -> str:

@@ -12,7 +12,8 @@ objects, on the arms and on the background (table, scenery and any distractors:
 distractors are background in the segmentation), and the mean colour feature of the
 tracked object's points and of all points. A scene that moves many points off the
 object, or moves the colour features far from the default scene's, shows it here
-before any policy is trained on it.
+before any policy is trained on it. ``--set KEY=VALUE`` changes the config first, as the
+sweep's ``--set`` does (e.g. a narrower crop box: ``--set data.crop_lo=[0.12,-0.34,0.76]``).
 """
 
 from __future__ import annotations
@@ -23,10 +24,26 @@ import sys
 
 import numpy as np
 
+from experiments.overrides import parse_override
+
 SEGMENT_NAMES = ("background", "left arm", "right arm")
 
 
-def scene_points(task: str, variant: str, episodes: int, seed: int = 0) -> dict:
+def task_config(task: str, overrides=()):
+    """The task's ``cpu`` training config with ``overrides`` ((dotted key, value), ...) set;
+    ValueError for an unknown key."""
+    import ml_collections
+
+    from experiments.configs import ppi as ppi_configs
+    from experiments.overrides import set_config_value
+
+    config = ml_collections.ConfigDict(ppi_configs.get_config(f"{task},cpu").to_dict())
+    for key, value in overrides:
+        set_config_value(config, key, value)
+    return config
+
+
+def scene_points(task: str, variant: str, episodes: int, seed: int = 0, config=None) -> dict:
     """Segment shares and colour means of the policy's points at reset, one scene.
 
     Returns ``object``, ``other_objects``, ``arms``, ``background`` (fractions of the
@@ -37,11 +54,10 @@ def scene_points(task: str, variant: str, episodes: int, seed: int = 0) -> dict:
     import jax.numpy as jnp
 
     from experiments import bridge
-    from experiments.configs import ppi as ppi_configs
     from ppi_jax import observation
     from ppi_jax.data import input_crop
 
-    config = ppi_configs.get_config(f"{task},cpu")
+    config = config or task_config(task)
     env = bridge.make_env(task, variant, run_config=config)
     cfg, crop = config.model, input_crop(config.data)
     tracked = observation.object_segment_id(env.tracked_object)
@@ -109,6 +125,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default="", help="also write the rows here")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        type=parse_override,
+        help="config value (dotted key; repeatable)",
+    )
     args = p.parse_args(argv)
     try:
         if args.task not in registry.ALL_TASKS:
@@ -116,20 +141,23 @@ def main(argv: list[str] | None = None) -> int:
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
         names = scenes.expand(args.variants)
+        config = task_config(args.task, args.overrides)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     names = (scenes.DEFAULT,) + tuple(n for n in names if n != scenes.DEFAULT)
     rows = {}
     for name in names:
-        rows[name] = scene_points(args.task, name, args.episodes, args.seed)
+        rows[name] = scene_points(args.task, name, args.episodes, args.seed, config)
         print(f"{name}: {100 * rows[name]['object']:.1f} % of the points on the object",
               flush=True)  # fmt: skip
     print(format_table(args.task, rows))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"task": args.task, "episodes": args.episodes, "seed": args.seed,
-                       "rows": rows}, f, indent=2)  # fmt: skip
+            record = {"task": args.task, "episodes": args.episodes, "seed": args.seed}
+            if args.overrides:
+                record["overrides"] = dict(args.overrides)
+            json.dump({**record, "rows": rows}, f, indent=2)
     return 0
 
 
