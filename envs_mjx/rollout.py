@@ -62,6 +62,7 @@ CLOUD_MODES = ("replan", "every_step", "none")
 
 __all__ = [
     "CLOUD_MODES",
+    "IdentityCache",
     "Policy",
     "as_policy",
     "episode_keys",
@@ -106,8 +107,8 @@ def as_policy(policy: Policy | Callable) -> Policy:
     return Policy(init=_empty_carry, act=act)
 
 
-class _IdentityCache:
-    """A small LRU cache keyed by object identity.
+class IdentityCache:
+    """A small LRU cache keyed by object identity (and a tuple of hashable settings).
 
     Envs hold device arrays (an ``mjx.Model``) and are not hashable; keying by
     ``id`` and keeping a strong reference to the keyed objects makes the id
@@ -133,8 +134,8 @@ class _IdentityCache:
         self._entries.clear()
 
 
-_EXPERT_CACHE = _IdentityCache(max_entries=16)
-_ROLLOUT_CACHE = _IdentityCache(max_entries=32)
+_EXPERT_CACHE = IdentityCache(max_entries=16)
+_ROLLOUT_CACHE = IdentityCache(max_entries=32)
 
 
 def expert_policy(env) -> Policy:

@@ -33,7 +33,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from envs_mjx import metrics as env_metrics
-from envs_mjx.rollout import episode_keys, rollout_episodes
+from envs_mjx.rollout import IdentityCache, episode_keys, rollout_episodes
 from experiments.bridge import adapter
 from experiments.bridge.videos import episode_recordings, recording_step_log
 from ppi_jax import evaluation
@@ -92,10 +92,10 @@ def make_env(task: str, variant: str = DEFAULT_VARIANT, run_config=None, overrid
 # Policy functions are pure functions of the policy spec (model_config.json +
 # normalizer.json), so loads of the same spec share them, and rollout policies are
 # shared per (policy, env, settings): repeated evaluations in one process (a
-# notebook, a trainer evaluating every N steps) reuse the compiled rollout.
-_POLICIES: dict[str, Any] = {}
-_ROLLOUT_POLICIES: dict[tuple, tuple] = {}
-_MAX_CACHED = 8
+# notebook, a trainer evaluating every N steps) reuse the compiled rollout, whose
+# own cache (envs_mjx.rollout) is keyed the same way.
+_POLICIES = IdentityCache(max_entries=8)
+_ROLLOUT_POLICIES = IdentityCache(max_entries=8)
 
 
 def _spec_text(workdir: str) -> str:
@@ -112,10 +112,7 @@ def load_ppi_policy(workdir: str, which="best", ema: bool = True):
     from ppi_jax.policy import load_policy
 
     policy, params = load_policy(workdir, which=which, ema=ema)
-    spec = _spec_text(workdir)
-    if spec not in _POLICIES and len(_POLICIES) >= _MAX_CACHED:
-        _POLICIES.pop(next(iter(_POLICIES)))
-    return _POLICIES.setdefault(spec, policy), params
+    return _POLICIES.get_or_build((), (_spec_text(workdir),), lambda: policy), params
 
 
 def ppi_policy(
@@ -139,16 +136,14 @@ def ppi_policy(
     policy, params = loaded or load_ppi_policy(workdir, which=which, ema=ema)
     crop = input_crop(run_config.data) if run_config is not None and "data" in run_config else None
     crop_key = None if crop is None else tuple(np.concatenate(crop).tolist())
-    key = (id(policy), id(env), int(env.tracked_object), crop_key, sampler or None, steps or None)
-    if key not in _ROLLOUT_POLICIES:
-        if len(_ROLLOUT_POLICIES) >= _MAX_CACHED:
-            _ROLLOUT_POLICIES.pop(next(iter(_ROLLOUT_POLICIES)))
-        rollout_policy = adapter.make_rollout_policy(
+    settings = (int(env.tracked_object), crop_key, sampler or None, steps or None)
+    rollout_policy = _ROLLOUT_POLICIES.get_or_build(
+        (policy, env), settings,
+        lambda: adapter.make_rollout_policy(
             policy, env.tracked_object, crop=crop, sampler=sampler or None, steps=steps or None
-        )
-        # The entry holds policy and env, so their ids stay unambiguous while it lives.
-        _ROLLOUT_POLICIES[key] = (policy, env, rollout_policy)
-    return _ROLLOUT_POLICIES[key][2], params
+        ),
+    )  # fmt: skip
+    return rollout_policy, params
 
 
 def score_episodes(

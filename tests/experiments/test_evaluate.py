@@ -106,6 +106,19 @@ def ppi_runs(workdir, toy_env, tmp_path_factory):
     return [read_report(out) for out in outs]
 
 
+def test_loads_of_one_run_share_its_policy_and_rollout_policy(workdir, toy_env):
+    """Repeated evaluations in one process reuse the compiled rollout: the same spec gives
+    the same policy functions, the same (policy, env, settings) the same rollout policy."""
+    config = bridge.load_run_config(workdir)
+    (a, params_a), (b, params_b) = bridge.load_ppi_policy(workdir), bridge.load_ppi_policy(workdir)
+    assert a is b and params_a is not params_b  # weights are read afresh
+    first, _ = bridge.ppi_policy(workdir, toy_env, config, loaded=(a, params_a))
+    again, _ = bridge.ppi_policy(workdir, toy_env, config, loaded=(b, params_b))
+    assert first is again
+    other, _ = bridge.ppi_policy(workdir, toy_env, config, loaded=(a, params_a), steps=1)
+    assert other is not first
+
+
 def test_ppi_cli_report_is_complete_and_scored(ppi_runs, workdir):
     report = ppi_runs[0]
     assert report["task"] == "lift_ball" and report["variant"] == "default"
