@@ -156,7 +156,7 @@ def success(config, si, data, info, touch) -> jax.Array:
     lifted = (tray_bottom - scene.TABLE_TOP_Z >= config.lift_height) & (
         item_bottom - scene.TABLE_TOP_Z >= config.lift_height
     )
-    held = jnp.all(info["grasp"][:, 0] | touch["pinch"][:, 0])
+    held = common.holds(info, touch, 0, 0) & common.holds(info, touch, 1, 0)
     level = quaternions.z_axis_xyzw(tray[3:7])[2] >= jnp.cos(config.max_tilt)
     return lifted & held & level
 

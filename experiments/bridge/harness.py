@@ -278,7 +278,7 @@ def evaluate_policy(
         part = score_episodes(
             result, max_steps=max_steps, tracked_object=int(env.tracked_object),
             settle_steps=settle_steps, rule=rule,
-            milestone_names=tuple(getattr(env, "milestone_names", ())),
+            milestone_names=tuple(env.milestone_names),
         )  # fmt: skip
         parts.append(part)
         successes += int(part["success"].sum())

@@ -52,6 +52,7 @@ class ToyEnv(NamedTuple):
     action_shape: tuple = (2, 8)
     control_dt: float = 0.1
     max_episode_steps: int = 12
+    milestone_names: tuple = ()
 
     @property
     def num_points(self) -> int:
