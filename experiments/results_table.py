@@ -37,6 +37,11 @@ CHART = os.path.join("docs", "images", "results.png")
 PRESET_ORDER = ("cpu", "cpu_long", "simple", "paper", "paper_long")
 VARIANT_ORDER = ("ppi", "continuous_on_pointflow", "continuous_on_keypose", "keyframe",
                  "continuous")  # fmt: skip
+# The generalisation scenes of envs_mjx.variants (a test keeps the two equal) and the share
+# of the default scene's success each should keep.
+SCENE_ORDER = ("unseen_color", "unseen_size", "lighting_dark", "lighting_flicker",
+               "distractors_few", "distractors_many")  # fmt: skip
+SCENE_TARGET = {name: 0.75 if name == "unseen_size" else 0.9 for name in SCENE_ORDER}
 # Two-sided 95 % quantiles of Student's t for 1..10 degrees of freedom.
 T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 
@@ -205,6 +210,51 @@ def overview(records) -> str:
     paper = [paper_results.PPI_MEAN[t] for t, _ in paper_results.TASKS]
     lines.append("| " + " | ".join(mean_row + [f"{sum(paper) / len(paper):.1f}"]) + " |")
     lines += ["", f"![ppi success per task, ours beside the paper's]({CHART})"]
+    scenes = generalisation(records)
+    if scenes:
+        lines += ["", scenes]
+    return "\n".join(lines)
+
+
+def generalisation(records) -> str:
+    """Markdown table of the ``ppi`` cells that were scored on generalisation scenes, or "".
+
+    A row per (task, preset label): the default scene's success and each scene's, with the
+    scene's share of the default's in parentheses (the mean over the cell's seeds).
+    """
+    rows = {}
+    for r in records:
+        if r.get("status") == "done" and r["variant"] == "ppi" and r.get("variants"):
+            rows.setdefault((r["task"], record_label(r)), []).append(r)
+    if not rows:
+        return ""
+    task_order = [t for t, _ in paper_results.TASKS]
+    keys = sorted(rows, key=lambda k: (task_order.index(k[0]), preset_order(k[1])))
+    visual, size = SCENE_TARGET["unseen_color"], SCENE_TARGET["unseen_size"]
+    lines = [
+        "Generalisation: success % of full PPI on each scene of `envs_mjx.variants` (its own "
+        "evaluation seed) and, in parentheses, its share of the default scene's success "
+        f"(the aim: >= {100 * visual:.0f} % on the visual scenes, >= {100 * size:.0f} % on "
+        "`unseen_size`).",
+        "",
+        "| task | preset | episodes | default | " + " | ".join(SCENE_ORDER) + " |",
+        "|" + "---|" * (4 + len(SCENE_ORDER)),
+    ]
+    for task, label in keys:
+        recs = rows[(task, label)]
+        default = sum(r["success_rate"] for r in recs) / len(recs)
+        cells = []
+        for name in SCENE_ORDER:
+            rates = [r["variants"][name]["success_rate"] for r in recs if name in r["variants"]]
+            if len(rates) < len(recs):
+                cells.append("")
+                continue
+            rate = sum(rates) / len(rates)
+            share = f" ({100 * rate / default:.0f} %)" if default > 0 else ""
+            cells.append(f"{_pct(rate)}{share}")
+        episodes = sorted({v["episodes"] for r in recs for v in r["variants"].values()})
+        lines.append(f"| {task} | `{label}` | {'/'.join(map(str, episodes))} | "
+                     f"{_pct(default)} | " + " | ".join(cells) + " |")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -90,3 +90,34 @@ def test_replace_section_keeps_the_rest():
     assert new == f"intro\n{results_table.START}\nnew table\n{results_table.END}\noutro\n"
     with pytest.raises(ValueError, match="markers"):
         results_table.replace_section("no markers", "x")
+
+
+def test_the_scene_columns_are_the_envs_variants():
+    from envs_mjx import variants
+
+    assert results_table.SCENE_ORDER == tuple(
+        n for n in variants.ALL_VARIANTS if n != variants.DEFAULT
+    )
+
+
+def test_generalisation_rows_give_each_scenes_share_of_the_default():
+    def scored(seed, rate, scenes):
+        rec = _record("lift_ball", seed=seed, rate=rate)
+        rec["variants"] = {n: {"success_rate": v, "episodes": 200} for n, v in scenes.items()}
+        return rec
+
+    scenes = dict.fromkeys(results_table.SCENE_ORDER, 0.4)
+    recs = [scored(0, 0.8, {**scenes, "lighting_dark": 0.0}), scored(1, 0.6, scenes),
+            _record("push_box", rate=0.5)]  # fmt: skip
+    text = results_table.generalisation(recs)
+    lines = text.splitlines()
+    assert sum(ln.startswith("| lift_ball") for ln in lines) == 1  # seeds averaged
+    assert not any(ln.startswith("| push_box") for ln in lines)  # no scenes scored
+    row = next(ln for ln in lines if ln.startswith("| lift_ball")).split(" | ")
+    header = next(ln for ln in lines if ln.startswith("| task")).split(" | ")
+    cell = dict(zip(header, row, strict=True))
+    assert cell["default"] == "70.0" and cell["episodes"] == "200"
+    assert cell["unseen_color"] == "40.0 (57 %)"  # 0.4 / 0.7
+    assert cell["lighting_dark"] == "20.0 (29 %)"  # mean of 0.0 and 0.4
+    assert results_table.generalisation([_record("push_box")]) == ""
+    assert text in results_table.overview(recs)
