@@ -23,6 +23,7 @@ from typing import Any, NamedTuple
 PAGE = os.path.join("docs", "benchmarks.md")
 H100_A = os.path.join("benchmarks", "h100_2026-12-14")
 H100_B = os.path.join("benchmarks", "h100_2026-12-14b")
+CPU_A = os.path.join("benchmarks", "cpu_2026-12-22")
 
 
 class Source(NamedTuple):
@@ -153,6 +154,34 @@ def render_profile_totals(records: list[tuple[dict, str]]) -> str:
     return "\n".join(lines)
 
 
+def render_eval(records: list[tuple[dict, str]]) -> str:
+    """`experiments.bench.eval` JSON files -> one Markdown table (a row per file and preset)."""
+    env = records[0][0]["environment"]
+    lines = [
+        f"{env['device']} ({env['backend']}), {env['cpu_count']} cores, jax {env['jax']}, "
+        f"mujoco {env['mujoco']}; random weights (episodes run to the limit, as failing ones "
+        "do); component shares timed apart from the fused rollout, so they overlap.",
+        "",
+        "| preset | task | code | sampler | batch | episodes | steps | compile s | "
+        "episodes/min | min / 1000 episodes (with compile) | physics | rendering | policy |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for data, code in records:
+        for r in data["rows"]:
+            c = r["components"]
+            lines.append(
+                f"| `{r['preset']}` | {r['task']} | `{code}` | {r['sampler']} "
+                f"{r['denoising_steps']} | {r['batch_size']} | {r['num_episodes']} | "
+                f"{r['max_steps']} | {_num(r['compile_s'], 1)} | "
+                f"{_num(r['episodes_per_min'], 1)} | "
+                f"{_num(r['minutes_per_1000_episodes'], 1)} "
+                f"({_num(r['minutes_per_1000_episodes_with_compile'], 1)}) | "
+                f"{100 * c['physics']['share']:.0f} % | {100 * c['rendering']['share']:.0f} % | "
+                f"{100 * c['policy']['share']:.0f} % |"
+            )
+    return "\n".join(lines)
+
+
 TABLES: dict[str, Table] = {
     "inference_h100": Table(
         render_inference,
@@ -173,6 +202,10 @@ TABLES: dict[str, Table] = {
     "profile_sample_h100": Table(
         render_profile_totals,
         (Source(os.path.join(H100_A, "profile_command_buffers.json"), "2a24b30"),),
+    ),
+    "eval_cpu": Table(
+        render_eval,
+        (Source(os.path.join(CPU_A, "bench_eval_lift_ball_cpu_b32.json"), "5ab5eab"),),
     ),
     "profile_grad_h100": Table(
         render_profile, (Source(os.path.join(H100_B, "prof_grad_summary.json"), "cbe072d"),)
