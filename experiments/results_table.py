@@ -180,8 +180,9 @@ def preset_section(preset: str, cells: dict) -> str:
 def overview(records) -> str:
     """The README's Results section (without the markers): ``ppi`` per task and preset."""
     by_preset = group(records)
+    # Tagged recipes (``cpu+color_jitter``) are in the generalisation table and the details.
     presets = [p for p in sorted(by_preset, key=preset_order)
-               if any(k[1] == "ppi" for k in by_preset[p])]  # fmt: skip
+               if "+" not in p and any(k[1] == "ppi" for k in by_preset[p])]  # fmt: skip
     if not presets:
         return "No results files yet (`python -m experiments.sweep` writes them)."
     summaries = {p: {k[0]: summarize_seeds(v) for k, v in by_preset[p].items() if k[1] == "ppi"}
@@ -293,8 +294,9 @@ def plot(records, path: str = CHART) -> str | None:
     from matplotlib.figure import Figure
 
     by_preset = group(records)
+    # Tagged recipes (``cpu+color_jitter``) are in the generalisation table and the details.
     presets = [p for p in sorted(by_preset, key=preset_order)
-               if any(k[1] == "ppi" for k in by_preset[p])]  # fmt: skip
+               if "+" not in p and any(k[1] == "ppi" for k in by_preset[p])]  # fmt: skip
     if not presets:
         return None
     tasks = [t for t, _ in paper_results.TASKS]

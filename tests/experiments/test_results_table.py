@@ -72,6 +72,7 @@ def test_results_pages_are_the_generated_ones(page, renderer):
 def test_overview_has_one_column_per_preset_and_every_task():
     long = [_record("lift_ball", rate=0.25), _record("push_box", rate=0.5)]
     recs = [_record("lift_ball", rate=0.75)] + [{**r, "preset": "cpu_long"} for r in long]
+    recs.append({**_record("lift_ball", rate=0.1), "tag": "jitter", "overrides": {"a": 1}})
     lines = results_table.overview(recs).splitlines()
     assert next(ln for ln in lines if ln.startswith("| task")) == (
         "| task | ppi, `cpu` | ppi, `cpu_long` | ppi, paper |"
