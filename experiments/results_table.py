@@ -259,6 +259,38 @@ def generalisation(records) -> str:
     return "\n".join(lines)
 
 
+def scene_details(records) -> str:
+    """Markdown: per ``ppi`` cell scored on scenes, each scene's success and the medians of
+    its interface errors (one seed: the first done record of each task and label), or ""."""
+    cells = {}
+    for r in records:
+        if r.get("status") == "done" and r["variant"] == "ppi" and r.get("variants"):
+            cells.setdefault((r["task"], record_label(r)), r)
+    if not cells:
+        return ""
+    task_order = [t for t, _ in paper_results.TASKS]
+
+    def num(x):
+        return "" if x is None else f"{x:.0f}"
+
+    lines = ["### Generalisation scenes", "",
+             "Per scene: success, and the medians over its episodes of the pointflow error "
+             "(mm) and the keypose position (mm) and rotation (deg) errors.", "",
+             "| task | preset | scene | success % | pointflow | keypose mm | keypose deg |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for task, label in sorted(cells, key=lambda k: (task_order.index(k[0]), preset_order(k[1]))):
+        r = cells[(task, label)]
+        scenes = {"default": r, **{n: r["variants"][n] for n in SCENE_ORDER if n in r["variants"]}}
+        for name, v in scenes.items():
+            lines.append(
+                f"| {task} | `{label}` | {name} | {_pct(v['success_rate'])} | "
+                f"{num(v.get('pointflow_error_mm_median'))} | "
+                f"{num(v.get('keypose_position_error_mm_median'))} | "
+                f"{num(v.get('keypose_rotation_error_deg_median'))} |"
+            )
+    return "\n".join(lines)
+
+
 def render(records) -> str:
     """The details page's generated part (without the markers) from results records."""
     by_preset = group(records)
@@ -271,6 +303,9 @@ def render(records) -> str:
         "results files); each file is one cell of `python -m experiments.sweep`.",
     ]
     parts += [preset_section(p, by_preset[p]) for p in presets]
+    scenes = scene_details(records)
+    if scenes:
+        parts.append(scenes)
     return "\n\n".join(parts)
 
 

@@ -122,3 +122,15 @@ def test_generalisation_rows_give_each_scenes_share_of_the_default():
     assert cell["lighting_dark"] == "20.0 (29 %)"  # mean of 0.0 and 0.4
     assert results_table.generalisation([_record("push_box")]) == ""
     assert text in results_table.overview(recs)
+
+
+def test_scene_details_list_each_scene_with_its_interface_errors():
+    rec = _record("lift_ball", rate=0.75)
+    rec["variants"] = {"lighting_dark": {"success_rate": 0.0, "pointflow_error_mm_median": 7.2,
+                                         "keypose_position_error_mm_median": 140.5,
+                                         "keypose_rotation_error_deg_median": 40.7}}  # fmt: skip
+    lines = results_table.scene_details([rec, _record("push_box")]).splitlines()
+    rows = [ln for ln in lines if ln.startswith("| lift_ball")]
+    assert rows == ["| lift_ball | `cpu` | default | 75.0 | 12 | 30 | 5 |",
+                    "| lift_ball | `cpu` | lighting_dark | 0.0 | 7 | 140 | 41 |"]  # fmt: skip
+    assert results_table.scene_details([_record("push_box")]) == ""
