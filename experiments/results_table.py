@@ -177,12 +177,30 @@ def preset_section(preset: str, cells: dict) -> str:
     return "\n".join(lines)
 
 
+def overview_presets(by_preset: dict) -> list[str]:
+    """The presets of the README overview and the chart, in order: those with ``ppi``
+    cells; tagged recipes (``cpu+color_jitter``) are in the generalisation table and the
+    details page instead."""
+    return [p for p in sorted(by_preset, key=preset_order)
+            if "+" not in p and any(k[1] == "ppi" for k in by_preset[p])]  # fmt: skip
+
+
+def scored_cells(records) -> list[tuple[tuple[str, str], list[dict]]]:
+    """The done ``ppi`` records scored on generalisation scenes, grouped by (task, preset
+    label) and in table order (tasks as the paper lists them, then presets)."""
+    cells: dict = {}
+    for r in records:
+        if r.get("status") == "done" and r["variant"] == "ppi" and r.get("variants"):
+            cells.setdefault((r["task"], record_label(r)), []).append(r)
+    task_order = [t for t, _ in paper_results.TASKS]
+    keys = sorted(cells, key=lambda k: (task_order.index(k[0]), preset_order(k[1])))
+    return [(k, cells[k]) for k in keys]
+
+
 def overview(records) -> str:
     """The README's Results section (without the markers): ``ppi`` per task and preset."""
     by_preset = group(records)
-    # Tagged recipes (``cpu+color_jitter``) are in the generalisation table and the details.
-    presets = [p for p in sorted(by_preset, key=preset_order)
-               if "+" not in p and any(k[1] == "ppi" for k in by_preset[p])]  # fmt: skip
+    presets = overview_presets(by_preset)
     if not presets:
         return "No results files yet (`python -m experiments.sweep` writes them)."
     summaries = {p: {k[0]: summarize_seeds(v) for k, v in by_preset[p].items() if k[1] == "ppi"}
@@ -223,14 +241,9 @@ def generalisation(records) -> str:
     A row per (task, preset label): the default scene's success and each scene's, with the
     scene's share of the default's in parentheses (the mean over the cell's seeds).
     """
-    rows = {}
-    for r in records:
-        if r.get("status") == "done" and r["variant"] == "ppi" and r.get("variants"):
-            rows.setdefault((r["task"], record_label(r)), []).append(r)
-    if not rows:
+    cells_by_key = scored_cells(records)
+    if not cells_by_key:
         return ""
-    task_order = [t for t, _ in paper_results.TASKS]
-    keys = sorted(rows, key=lambda k: (task_order.index(k[0]), preset_order(k[1])))
     visual, size = SCENE_TARGET["unseen_color"], SCENE_TARGET["unseen_size"]
     lines = [
         "Generalisation: success % of full PPI on each scene of `envs_mjx.variants` (its own "
@@ -241,8 +254,7 @@ def generalisation(records) -> str:
         "| task | preset | episodes | default | " + " | ".join(SCENE_ORDER) + " |",
         "|" + "---|" * (4 + len(SCENE_ORDER)),
     ]
-    for task, label in keys:
-        recs = rows[(task, label)]
+    for (task, label), recs in cells_by_key:
         default = sum(r["success_rate"] for r in recs) / len(recs)
         cells = []
         for name in SCENE_ORDER:
@@ -262,13 +274,9 @@ def generalisation(records) -> str:
 def scene_details(records) -> str:
     """Markdown: per ``ppi`` cell scored on scenes, each scene's success and the medians of
     its interface errors (one seed: the first done record of each task and label), or ""."""
-    cells = {}
-    for r in records:
-        if r.get("status") == "done" and r["variant"] == "ppi" and r.get("variants"):
-            cells.setdefault((r["task"], record_label(r)), r)
-    if not cells:
+    cells_by_key = scored_cells(records)
+    if not cells_by_key:
         return ""
-    task_order = [t for t, _ in paper_results.TASKS]
 
     def num(x):
         return "" if x is None else f"{x:.0f}"
@@ -278,8 +286,7 @@ def scene_details(records) -> str:
              "(mm) and the keypose position (mm) and rotation (deg) errors.", "",
              "| task | preset | scene | success % | pointflow | keypose mm | keypose deg |",
              "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for task, label in sorted(cells, key=lambda k: (task_order.index(k[0]), preset_order(k[1]))):
-        r = cells[(task, label)]
+    for (task, label), (r, *_) in cells_by_key:
         scenes = {"default": r, **{n: r["variants"][n] for n in SCENE_ORDER if n in r["variants"]}}
         for name, v in scenes.items():
             lines.append(
@@ -329,9 +336,7 @@ def plot(records, path: str = CHART) -> str | None:
     from matplotlib.figure import Figure
 
     by_preset = group(records)
-    # Tagged recipes (``cpu+color_jitter``) are in the generalisation table and the details.
-    presets = [p for p in sorted(by_preset, key=preset_order)
-               if "+" not in p and any(k[1] == "ppi" for k in by_preset[p])]  # fmt: skip
+    presets = overview_presets(by_preset)
     if not presets:
         return None
     tasks = [t for t, _ in paper_results.TASKS]
