@@ -344,8 +344,8 @@ def evaluate_scenes(config, workdir: str, scene_variants, episodes: int, log=pri
         result = bridge.evaluate_policy(
             env, policy, params, num_episodes=episodes,
             max_steps=e.max_steps or env.max_episode_steps, replan_every=e.replan_every,
-            seed=scene_seed(config), batch_size=bridge.default_batch_size(episodes),
-            settle_steps=config.demos.settle_steps, rule=keyframe_rule(config.data),
+            seed=scene_seed(config), settle_steps=config.demos.settle_steps,
+            rule=keyframe_rule(config.data),
         )  # fmt: skip
         out[variant] = {**eval_fields(result["summary"]), "seed": scene_seed(config),
                         "wall_s": round(result["wall_s"], 1)}  # fmt: skip

@@ -216,7 +216,6 @@ def evaluate(config, workdir: str, env=None, log=print) -> dict:
     result = bridge.evaluate_policy(
         env, rollout_policy, params, num_episodes=e.num_episodes, max_steps=max_steps,
         replan_every=e.replan_every, seed=e.seed,
-        batch_size=bridge.default_batch_size(e.num_episodes),
         settle_steps=config.demos.settle_steps, rule=keyframe_rule(config.data),
     )  # fmt: skip
     summary, wall = result["summary"], result["wall_s"]
