@@ -50,6 +50,12 @@ def t95(dof: int) -> float:
     return T95[dof - 1] if dof <= len(T95) else 1.96
 
 
+def machine_label(record: dict) -> str:
+    """A cell's machine; a cell trained on one machine and evaluated on another names both."""
+    evaluated, trained = record.get("machine", "?"), record.get("train_machine")
+    return evaluated if trained in (None, evaluated) else f"{trained} (train), {evaluated} (eval)"
+
+
 def summarize_seeds(records: list[dict]) -> dict:
     """One (task, variant, preset) over its seeds.
 
@@ -62,7 +68,7 @@ def summarize_seeds(records: list[dict]) -> dict:
     failed = [r for r in records if r.get("status") != "done"]
     out = {"status": "failed" if not done else ("partial" if failed else "done"),
            "seeds": len(done), "failed": len(failed),
-           "machines": sorted({r.get("machine", "?") for r in records})}  # fmt: skip
+           "machines": sorted({machine_label(r) for r in records})}  # fmt: skip
     if not done:
         return out
     rates = [r["success_rate"] for r in done]

@@ -134,3 +134,12 @@ def test_scene_details_list_each_scene_with_its_interface_errors():
     assert rows == ["| lift_ball | `cpu` | default | 75.0 | 12 | 30 | 5 |",
                     "| lift_ball | `cpu` | lighting_dark | 0.0 | 7 | 140 | 41 |"]  # fmt: skip
     assert results_table.scene_details([_record("push_box")]) == ""
+
+
+def test_a_cell_trained_and_evaluated_on_two_machines_names_both():
+    same = {**_record("lift_ball"), "train_machine": "cpu x2"}
+    split = {**_record("lift_ball", seed=1), "train_machine": "H100 x1"}
+    assert results_table.machine_label(_record("lift_ball")) == "cpu x2"
+    assert results_table.machine_label(same) == "cpu x2"
+    assert results_table.summarize_seeds([same, split])["machines"] == [
+        "H100 x1 (train), cpu x2 (eval)", "cpu x2"]  # fmt: skip

@@ -188,3 +188,13 @@ def test_bad_overrides_are_named_before_any_cell_runs(argv, message, capsys, tmp
     code = sweep.main(["--tasks", "lift_ball", "--dry_run", "--results", str(tmp_path), *argv])
     assert code == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_training_machine_is_kept_for_a_run_evaluated_elsewhere(tmp_path, monkeypatch):
+    workdir = str(tmp_path)
+    assert sweep.train_machine(workdir, trained_here=False) is None  # no record yet
+    monkeypatch.setattr(sweep, "machine", lambda: "NVIDIA H100 80GB HBM3 x1")
+    assert sweep.train_machine(workdir, trained_here=True) == "NVIDIA H100 80GB HBM3 x1"
+    monkeypatch.setattr(sweep, "machine", lambda: "AMD EPYC, 2 cores")
+    # A later process that only evaluates reads the trainer's machine from the run dir.
+    assert sweep.train_machine(workdir, trained_here=False) == "NVIDIA H100 80GB HBM3 x1"
