@@ -79,6 +79,9 @@ COMPACT_FORM = dict(
 )
 
 
+POINT_FEATURES = ("colors", "none")
+
+
 def _base() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.preset = "paper"
@@ -88,6 +91,10 @@ def _base() -> ml_collections.ConfigDict:
     c.ffn_hidden = 288
     c.num_points = 6144
     c.feature_dim = 384
+    # What the per-point features carry into the model: "colors" (the cloud's colours;
+    # authors) | "none" (zeros: the policy sees geometry only, so lighting and object
+    # colour cannot change its input).
+    c.point_features = "colors"
     c.lang_dim = 1024
     c.state_hidden = 128
     c.num_query = 200
@@ -306,6 +313,10 @@ def validate(cfg) -> None:
     for name in ("num_query", "num_keyposes", "horizon", "num_points", "feature_dim", "lang_dim"):
         if int(cfg[name]) < 1:
             raise ValueError(f"model.{name}={cfg[name]} must be >= 1")
+    if cfg.get("point_features", "colors") not in POINT_FEATURES:
+        raise ValueError(
+            f"model.point_features={cfg.point_features!r}; valid: {', '.join(POINT_FEATURES)}"
+        )
     if cfg.get("attention_implementation", "") not in ("", "xla", "cudnn"):
         raise ValueError(
             f"model.attention_implementation={cfg.attention_implementation!r}; "

@@ -82,6 +82,24 @@ def test_keypose_tokens_do_not_affect_pointflow(full, denoise):
     assert float(jnp.max(jnp.abs(a["action_eps_pos"] - b["action_eps_pos"]))) > 1e-4
 
 
+def test_geometry_only_features_make_the_outputs_colour_blind(full, denoise):
+    cfg, pol, params, batch = full
+    kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(5))
+    t = jnp.array([3, 40])
+    recoloured = {**batch, "features": jax.random.uniform(jax.random.PRNGKey(6),
+                                                         batch["features"].shape)}  # fmt: skip
+    # With colours, other colours change every output (the test can fail) ...
+    a, b = denoise(params, batch, kp, ct, t), denoise(params, recoloured, kp, ct, t)
+    assert float(jnp.max(jnp.abs(a["action_eps_pos"] - b["action_eps_pos"]))) > 1e-3
+    # ... with point_features="none" (same parameter tree) no output does.
+    cfg_none = cfg.copy_and_resolve_references()
+    cfg_none.point_features = "none"
+    pol_none = policy_lib.make_policy(cfg_none, pol.normalizer)
+    a, b = (_denoise(pol_none, params, x, kp, ct, t) for x in (batch, recoloured))
+    for name in a:
+        np.testing.assert_allclose(a[name], b[name], atol=1e-6, err_msg=name)
+
+
 def _perturbed(params, seed=0):
     """Randomises every parameter so zero-initialised AdaLN layers are active."""
     leaves, tree = jax.tree_util.tree_flatten(params)
@@ -259,7 +277,8 @@ def test_bad_configs_raise():
         presets.validate(c)
     for key, value, match in (("mlp_activation", "tanh", "mlp_activation"),
                               ("layer_scan_unroll", -1, "layer_scan_unroll"),
-                              ("sa_gather_grad", "bf16", "sa_gather_grad")):  # fmt: skip
+                              ("sa_gather_grad", "bf16", "sa_gather_grad"),
+                              ("point_features", "rgb", "point_features")):  # fmt: skip
         c = presets.model_config("cpu")
         c[key] = value
         with pytest.raises(ValueError, match=match):
