@@ -263,18 +263,15 @@ def success_evaluator(config, env=None):
 
     e = config.eval
     env = env or eval_env(config)
-    cache: dict = {}
+    crop = input_crop(config.data)
 
     def evaluate_fn(policy, params, step):
         del step
-        if cache.get("source") is not policy:
-            cache["source"] = policy
-            cache["policy"] = bridge.adapter.make_rollout_policy(
-                policy, env.tracked_object, crop=input_crop(config.data),
-                sampler=e.sampler or None, steps=e.num_inference_steps or None,
-            )  # fmt: skip
+        rollout_policy = bridge.rollout_policy(
+            policy, env, crop=crop, sampler=e.sampler or None, steps=e.num_inference_steps or None
+        )  # fmt: skip
         result = bridge.evaluate_policy(
-            env, cache["policy"], params, num_episodes=e.train_episodes,
+            env, rollout_policy, params, num_episodes=e.train_episodes,
             max_steps=e.max_steps or env.max_episode_steps, replan_every=e.replan_every,
             seed=e.seed + TRAIN_EVAL_SEED_OFFSET, batch_size=e.train_episodes,
             settle_steps=config.demos.settle_steps, rule=keyframe_rule(config.data),

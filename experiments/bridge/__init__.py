@@ -31,6 +31,7 @@ from experiments.bridge.harness import (
     load_run_config,
     make_env,
     ppi_policy,
+    rollout_policy,
     score_episodes,
 )
 from experiments.bridge.videos import (
@@ -54,6 +55,7 @@ __all__ = [
     "load_run_config",
     "make_env",
     "ppi_policy",
+    "rollout_policy",
     "recording_step_log",
     "score_episodes",
     "write_videos",

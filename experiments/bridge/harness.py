@@ -135,15 +135,22 @@ def ppi_policy(
 
     policy, params = loaded or load_ppi_policy(workdir, which=which, ema=ema)
     crop = input_crop(run_config.data) if run_config is not None and "data" in run_config else None
+    return rollout_policy(policy, env, crop=crop, sampler=sampler, steps=steps), params
+
+
+def rollout_policy(policy, env, *, crop=None, sampler: str | None = None,
+                   steps: int | None = None):  # fmt: skip
+    """``adapter.make_rollout_policy`` of a ppi_jax policy for ``env``, one per (policy,
+    env, settings): a later call with the same returns the same functions, so rollouts
+    of it reuse their compiled programs. ``crop``: ``data.input_crop`` or None."""
     crop_key = None if crop is None else tuple(np.concatenate(crop).tolist())
     settings = (int(env.tracked_object), crop_key, sampler or None, steps or None)
-    rollout_policy = _ROLLOUT_POLICIES.get_or_build(
+    return _ROLLOUT_POLICIES.get_or_build(
         (policy, env), settings,
         lambda: adapter.make_rollout_policy(
             policy, env.tracked_object, crop=crop, sampler=sampler or None, steps=steps or None
         ),
     )  # fmt: skip
-    return rollout_policy, params
 
 
 def score_episodes(

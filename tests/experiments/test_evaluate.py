@@ -117,6 +117,8 @@ def test_loads_of_one_run_share_its_policy_and_rollout_policy(workdir, toy_env):
     assert first is again
     other, _ = bridge.ppi_policy(workdir, toy_env, config, loaded=(a, params_a), steps=1)
     assert other is not first
+    # The trainer's in-training evaluation asks the same cache (no crop in this run).
+    assert bridge.rollout_policy(a, toy_env) is first
 
 
 def test_ppi_cli_report_is_complete_and_scored(ppi_runs, workdir):
