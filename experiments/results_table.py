@@ -153,8 +153,8 @@ def preset_section(preset: str, cells: dict) -> str:
         mean_row += [label, f"{sum(paper) / len(paper):.1f}"]
     lines.append("| " + " | ".join(mean_row) + " |")
     lines += ["", "| task | variant | seeds | episodes | steps to success | pointflow error "
-              "(mm, median) | keypose error (mm / deg, median) | time per cell | machine |",
-              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+              "(mm, median) | keypose error (mm / deg, median) | milestones (% of episodes) | "
+              "time per cell | machine |", "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for task in tasks:
         for v in variants:
             recs = [r for r in cells.get((task, v), []) if r.get("status") == "done"]
@@ -162,7 +162,7 @@ def preset_section(preset: str, cells: dict) -> str:
             if s is None:
                 continue
             if not recs:
-                lines.append(f"| {task} | {v} | 0 | | | | | | {', '.join(s['machines'])} |")
+                lines.append(f"| {task} | {v} | 0 | | | | | | | {', '.join(s['machines'])} |")
                 continue
 
             def mean_of(name, recs=recs):
@@ -178,9 +178,19 @@ def preset_section(preset: str, cells: dict) -> str:
                 f"{'' if steps is None else f'{steps:.0f}'} | "
                 f"{'' if flow is None else f'{flow:.0f}'} | "
                 f"{'' if pos is None else f'{pos:.0f}'} / {'' if rot is None else f'{rot:.0f}'} | "
-                f"{_minutes(s['wall_s'])} | {', '.join(s['machines'])} |"
+                f"{format_milestones(recs)} | {_minutes(s['wall_s'])} | {', '.join(s['machines'])} |"
             )
     return "\n".join(lines)
+
+
+def format_milestones(records: list[dict]) -> str:
+    """Each milestone's share of episodes (mean over the seeds that report it), in the
+    task's order: ``broom_grasped 31.5, pan_grasped 38.5``; empty for a task without."""
+    rates: dict[str, list[float]] = {}
+    for r in records:
+        for name, rate in (r.get("milestones") or {}).items():
+            rates.setdefault(name, []).append(rate)
+    return ", ".join(f"{name} {_pct(sum(v) / len(v))}" for name, v in rates.items())
 
 
 def overview_presets(by_preset: dict) -> list[str]:

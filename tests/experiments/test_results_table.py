@@ -143,3 +143,11 @@ def test_a_cell_trained_and_evaluated_on_two_machines_names_both():
     assert results_table.machine_label(same) == "cpu x2"
     assert results_table.summarize_seeds([same, split])["machines"] == [
         "H100 x1 (train), cpu x2 (eval)", "cpu x2"]  # fmt: skip
+
+
+def test_milestones_are_the_mean_share_over_seeds_in_the_tasks_order():
+    recs = [{**_record("sweep_to_dustpan", seed=i),
+             "milestones": {"broom_grasped": b, "pan_grasped": p}}
+            for i, (b, p) in enumerate(((0.3, 0.4), (0.5, 0.2)))]  # fmt: skip
+    assert results_table.format_milestones(recs) == "broom_grasped 40.0, pan_grasped 30.0"
+    assert results_table.format_milestones([_record("lift_ball")]) == ""
