@@ -178,7 +178,8 @@ def preset_section(preset: str, cells: dict) -> str:
                 f"{'' if steps is None else f'{steps:.0f}'} | "
                 f"{'' if flow is None else f'{flow:.0f}'} | "
                 f"{'' if pos is None else f'{pos:.0f}'} / {'' if rot is None else f'{rot:.0f}'} | "
-                f"{format_milestones(recs)} | {_minutes(s['wall_s'])} | {', '.join(s['machines'])} |"
+                f"{format_milestones(recs)} | {_minutes(s['wall_s'])} | "
+                f"{', '.join(s['machines'])} |"
             )
     return "\n".join(lines)
 

@@ -347,14 +347,50 @@ def scene_seed(config) -> int:
     return int(config.eval.seed) + 1000
 
 
-def evaluate_scenes(config, workdir: str, scene_variants, episodes: int, log=print) -> dict:
-    """Success of the cell's policy on each generalisation scene (``envs_mjx.variants``)."""
+SCENE_RECORDS = "scene_evals"
+
+
+def scene_key(config, variant: str, episodes: int, trained: dict) -> dict:
+    """What a scene's evaluation depends on: the scene, the episodes, the trained run
+    (its last and best steps), the cell's config (eval settings included) and the code."""
+    return {"variant": variant, "episodes": int(episodes), "step": trained.get("step"),
+            "best_step": trained.get("best_step"), "config_hash": config_hash(config),
+            "commit": commit()}  # fmt: skip
+
+
+def kept_scene(workdir: str, key: dict) -> dict | None:
+    """The fields of a scene evaluated earlier with the same ``key`` (``<workdir>/
+    scene_evals/<variant>.json``), or None: an interrupted cell keeps its finished scenes."""
+    file = os.path.join(workdir, SCENE_RECORDS, f"{key['variant']}.json")
+    if not os.path.exists(file):
+        return None
+    record = errors.read_json(file, "an earlier scene evaluation")
+    return record.get("fields") if record.get("key") == key else None
+
+
+def evaluate_scenes(config, workdir: str, scene_variants, episodes: int, log=print,
+                    trained: dict | None = None) -> dict:  # fmt: skip
+    """Success of the cell's policy on each generalisation scene (``envs_mjx.variants``).
+
+    Each scene's fields are written to ``<workdir>/scene_evals/`` as it finishes and
+    reused by a later call with the same :func:`scene_key` (``trained``: the training
+    summary, ``step`` and ``best_step``), so a cell cut during its scenes resumes at the
+    first unfinished one.
+    """
     from experiments import bridge
     from ppi_jax.evaluation import keyframe_rule
 
-    e, out = config.eval, {}
-    loaded = bridge.load_ppi_policy(workdir, which=e.which, ema=e.ema)
+    e, out, trained = config.eval, {}, trained or {}
+    loaded = None
     for variant in scene_variants:
+        key = scene_key(config, variant, episodes, trained)
+        kept = kept_scene(workdir, key)
+        if kept is not None:
+            out[variant] = kept
+            log(f"  {variant}: {100 * kept['success_rate']:.1f}% ({kept['successes']}/"
+                f"{episodes}), evaluated earlier")  # fmt: skip
+            continue
+        loaded = loaded or bridge.load_ppi_policy(workdir, which=e.which, ema=e.ema)
         env = bridge.make_env(config.task, variant, run_config=config)
         policy, params = bridge.ppi_policy(
             workdir, env, config, sampler=e.sampler or None,
@@ -368,6 +404,8 @@ def evaluate_scenes(config, workdir: str, scene_variants, episodes: int, log=pri
         )  # fmt: skip
         out[variant] = {**eval_fields(result["summary"]), "seed": scene_seed(config),
                         "wall_s": round(result["wall_s"], 1)}  # fmt: skip
+        errors.write_json_atomic(os.path.join(workdir, SCENE_RECORDS, f"{variant}.json"),
+                                 {"key": key, "fields": out[variant]}, indent=2)  # fmt: skip
         s = result["summary"]
         log(f"  {variant}: {100 * s['success_rate']:.1f}% ({s['successes']}/{episodes}) "
             f"in {result['wall_s']:.0f} s")  # fmt: skip
@@ -391,7 +429,8 @@ def run_cell(cell: Cell, *, episodes: int, results_dir: str, runs_dir: str,
         summary = out["train"]
         trainer_machine = train_machine(workdir, summary["step"] > summary.get("start_step", 0))
         scene_start = time.perf_counter()
-        scene = evaluate_scenes(config, workdir, scene_variants, scene_episodes or episodes, log)
+        scene = evaluate_scenes(config, workdir, scene_variants, scene_episodes or episodes, log,
+                                trained=summary)  # fmt: skip
         if scene_variants:
             wall["scenes"] = time.perf_counter() - scene_start
         record = cell_record(cell, config, summary, out["eval"]["summary"], scene, wall,

@@ -198,3 +198,50 @@ def test_the_training_machine_is_kept_for_a_run_evaluated_elsewhere(tmp_path, mo
     monkeypatch.setattr(sweep, "machine", lambda: "AMD EPYC, 2 cores")
     # A later process that only evaluates reads the trainer's machine from the run dir.
     assert sweep.train_machine(workdir, trained_here=False) == "NVIDIA H100 80GB HBM3 x1"
+
+
+def test_an_interrupted_cell_keeps_its_finished_scenes(tmp_path, monkeypatch):
+    from experiments import bridge
+
+    evaluated = []
+    summary = {"num_episodes": 4, "successes": 3, "success_rate": 0.75,
+               "success_ci95": [0.3, 0.95], "final_success_rate": 0.75,
+               "mean_steps_to_success": 40.0, "median_steps_to_success": 40.0,
+               "pointflow_error": 0.01, "keypose_pos_error": 0.03,
+               "keypose_rot_error": 0.1}  # fmt: skip
+
+    class Env:
+        max_episode_steps = 10
+
+        def __init__(self, variant):
+            self.variant = variant
+
+    def fake_evaluate(env, policy, params, **kw):
+        evaluated.append(env.variant)
+        if len(evaluated) == 2 and fail_second:
+            raise RuntimeError("killed")
+        return {"summary": summary, "wall_s": 1.0}
+
+    monkeypatch.setattr(bridge, "load_ppi_policy", lambda *a, **k: ("policy", "params"))
+    monkeypatch.setattr(bridge, "make_env", lambda task, variant, **k: Env(variant))
+    monkeypatch.setattr(bridge, "ppi_policy", lambda *a, **k: ("policy", "params"))
+    monkeypatch.setattr(bridge, "evaluate_policy", fake_evaluate)
+    config = sweep.cell_config(sweep.Cell("lift_ball", "ppi", "cpu", 0), 4)
+    scenes, trained = ["lighting_dark", "unseen_color"], {"step": 8, "best_step": 8}
+
+    fail_second = True
+    with pytest.raises(RuntimeError, match="killed"):
+        sweep.evaluate_scenes(config, str(tmp_path), scenes, 4, log=lambda m: None,
+                              trained=trained)  # fmt: skip
+    fail_second = False
+    out = sweep.evaluate_scenes(config, str(tmp_path), scenes, 4, log=lambda m: None,
+                                trained=trained)  # fmt: skip
+    # The rerun evaluates only the scene the first call did not finish.
+    assert evaluated == ["lighting_dark", "unseen_color", "unseen_color"]
+    assert set(out) == set(scenes) and out["lighting_dark"]["success_rate"] == 0.75
+    # Another checkpoint (training went on), or other episodes, evaluates afresh.
+    sweep.evaluate_scenes(config, str(tmp_path), scenes[:1], 4, log=lambda m: None,
+                          trained={"step": 10, "best_step": 10})  # fmt: skip
+    sweep.evaluate_scenes(config, str(tmp_path), scenes[:1], 6, log=lambda m: None,
+                          trained={"step": 10, "best_step": 10})  # fmt: skip
+    assert evaluated[3:] == ["lighting_dark", "lighting_dark"]
