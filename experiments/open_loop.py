@@ -1,0 +1,146 @@
+"""Open-loop interface errors of a trained run on its own demonstrations, training
+episodes against validation episodes.
+
+    python -m experiments.open_loop --workdir RUN [--frames 64] [--json OUT]
+
+Samples the run's policy (its own sampler, the best checkpoint's EMA weights) on frames
+of the training and of the validation episodes of the run's store and prints, per split,
+the median pointflow error and, per arm, the median keypose position and rotation error
+at the next keyframe and over all K predicted keyframes. A policy that is precise on its
+training episodes but not on held-out ones overfits its demonstrations; one that is
+imprecise on both lacks capacity or input resolution. No simulator is involved: this is
+the error before any closed-loop drift.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+from ppi_jax import errors
+
+ARMS = ("left", "right")
+
+
+def pick_frames(frames: np.ndarray, num: int, seed: int) -> np.ndarray:
+    """(num,) distinct frames drawn from ``frames`` with a seeded generator, sorted (all
+    of them when there are fewer)."""
+    rng = np.random.default_rng(seed)
+    if len(frames) <= num:
+        return np.sort(frames)
+    return np.sort(rng.choice(frames, size=num, replace=False))
+
+
+def arm_errors(predicted: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, 2, K, >=7) keyposes -> per-arm position error (m) and rotation error (rad),
+    each (B, 2, K)."""
+    from ppi_jax import geometry
+
+    pos = np.linalg.norm(predicted[..., :3] - true[..., :3], axis=-1)
+    qa = geometry.quat_normalize(np.asarray(predicted[..., 3:7], np.float32))
+    qb = geometry.quat_normalize(np.asarray(true[..., 3:7], np.float32))
+    return pos, np.asarray(geometry.quat_angle_between(qa, qb), np.float64)
+
+
+def split_errors(predicted: dict, batch: dict) -> dict:
+    """Medians of one split's predictions against its labels (mm and degrees)."""
+    from ppi_jax import evaluation
+
+    flow = evaluation.pointflow_error(predicted["pointflow"], batch["pointflow"])  # (B,)
+    pos, rot = arm_errors(np.asarray(predicted["keyposes"]), np.asarray(batch["keyposes"]))
+    out = {"frames": int(flow.shape[0]), "pointflow_mm": float(1e3 * np.median(flow))}
+    for a, arm in enumerate(ARMS):
+        out[arm] = {
+            "next_keypose_mm": float(1e3 * np.median(pos[:, a, 0])),
+            "next_keypose_deg": float(np.degrees(np.median(rot[:, a, 0]))),
+            "all_keyposes_mm": float(1e3 * np.median(pos[:, a])),
+            "all_keyposes_deg": float(np.degrees(np.median(rot[:, a]))),
+        }
+    return out
+
+
+def open_loop_errors(workdir: str, *, frames: int = 64, seed: int = 0, batch_size: int = 32,
+                     which: str = "best") -> dict:  # fmt: skip
+    """``{"train": ..., "val": ...}`` (:func:`split_errors`) of the run in ``workdir``."""
+    import jax
+
+    from experiments import bridge
+    from ppi_jax import data
+    from ppi_jax import policy as policy_lib
+
+    run_config = bridge.load_run_config(workdir)
+    if run_config is None:
+        raise errors.RunDirError(f"{workdir} has no config.json: not a training run")
+    policy, params = policy_lib.load_policy(workdir, which=which, ema=True)
+    ds = data.load_dataset(run_config.data.path, policy.config, run_config.data,
+                           int(run_config.seed))  # fmt: skip
+    sample = jax.jit(policy.sample)
+    out = {"workdir": os.path.abspath(workdir), "store": run_config.data.path}
+    for split, pool in (("train", ds.train_frames), ("val", ds.val_frames)):
+        if len(pool) == 0:
+            raise errors.ConfigError(f"{run_config.data.path}: no {split} frames")
+        picked = pick_frames(pool, frames, seed)
+        rng = np.random.default_rng([seed, 1])
+        preds, batches = [], []
+        for start in range(0, len(picked), batch_size):
+            batch = data.make_batch(ds, picked[start : start + batch_size], rng)
+            obs = {k: batch[k] for k in policy_lib.OBS_KEYS}
+            key = jax.random.PRNGKey(seed + start)
+            preds.append(jax.device_get(sample(params, obs, key)))
+            batches.append(batch)
+        joined = {k: np.concatenate([p[k] for p in preds]) for k in ("keyposes", "pointflow")}
+        labels = {k: np.concatenate([b[k] for b in batches]) for k in ("keyposes", "pointflow")}
+        out[split] = split_errors(joined, labels)
+    return out
+
+
+def format_table(result: dict) -> str:
+    lines = ["| split | frames | pointflow (mm) | arm | next keypose (mm / deg) | "
+             "all keyposes (mm / deg) |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for split in ("train", "val"):
+        s = result[split]
+        for arm in ARMS:
+            a = s[arm]
+            lines.append(
+                f"| {split} | {s['frames']} | {s['pointflow_mm']:.0f} | {arm} | "
+                f"{a['next_keypose_mm']:.0f} / {a['next_keypose_deg']:.0f} | "
+                f"{a['all_keyposes_mm']:.0f} / {a['all_keyposes_deg']:.0f} |"
+            )
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--workdir", required=True, help="a training run directory")
+    p.add_argument("--frames", type=int, default=64, help="frames per split (default 64)")
+    p.add_argument("--seed", type=int, default=0, help="frame choice and sampling seed")
+    p.add_argument("--batch_size", type=int, default=32)
+    p.add_argument("--which", default="best", help="checkpoint: best | latest")
+    p.add_argument("--json", default="", help="also write the result to this file")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.frames < 1 or args.batch_size < 1:
+        print("error: --frames and --batch_size must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        result = open_loop_errors(args.workdir, frames=args.frames, seed=args.seed,
+                                  batch_size=args.batch_size, which=args.which)  # fmt: skip
+    except (errors.UserError, OSError) as error:
+        print(f"error: {errors.one_line(error)}", file=sys.stderr)
+        return 2
+    print(format_table(result))
+    if args.json:
+        errors.write_json_atomic(args.json, result, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""experiments.open_loop: a run's interface errors on its own training and validation frames."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import open_loop
+from experiments.configs import ppi
+from ppi_jax import checkpoint, data, presets
+from ppi_jax import policy as policy_lib
+
+
+def test_errors_are_per_arm_at_the_next_and_over_all_keyframes():
+    rng = np.random.default_rng(0)
+    keyposes = rng.normal(size=(6, 2, 3, 8))
+    keyposes[..., 3:7] = [0.0, 0.0, 0.0, 1.0]
+    flow = rng.normal(size=(6, 3, 5, 3))
+    labels = {"keyposes": keyposes, "pointflow": flow}
+    shifted = keyposes.copy()
+    shifted[:, 0, 0, 0] += 0.010  # the left hand's next keypose 10 mm off along x
+    shifted[:, 1, :, 1] += 0.004  # the right hand's keyposes all 4 mm off along y
+    out = open_loop.split_errors({"keyposes": shifted, "pointflow": flow + [0, 0, 0.002]},
+                                 labels)  # fmt: skip
+    assert out["frames"] == 6 and out["pointflow_mm"] == pytest.approx(2.0)
+    assert out["left"]["next_keypose_mm"] == pytest.approx(10.0)
+    assert out["left"]["all_keyposes_mm"] == pytest.approx(0.0)  # median of 10, 0, 0
+    assert out["right"]["next_keypose_mm"] == pytest.approx(4.0)
+    assert out["right"]["all_keyposes_mm"] == pytest.approx(4.0)
+    assert out["left"]["next_keypose_deg"] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_frames_are_distinct_sorted_and_seeded():
+    pool = np.arange(100, 200)
+    a = open_loop.pick_frames(pool, 10, seed=3)
+    assert len(set(a.tolist())) == 10 and np.all(np.diff(a) > 0) and set(a) <= set(pool)
+    assert np.array_equal(a, open_loop.pick_frames(pool, 10, seed=3))
+    assert np.array_equal(open_loop.pick_frames(pool[:4], 10, seed=3), pool[:4])
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A tiny run directory with random weights over a synthetic store."""
+    root = tmp_path_factory.mktemp("open_loop")
+    store = str(root / "store.zarr")
+    data.write_synthetic_store(store, num_episodes=5, episode_len=16, num_points=48, seed=1)
+    c = ppi.get_config("lift_ball,cpu")
+    c.model = presets.model_config("tiny", c.model.variant)
+    c.data.path, c.data.crop_lo, c.data.crop_hi, c.data.pad_to = store, (), (), 0
+    workdir = root / "run"
+    workdir.mkdir()
+    (workdir / "config.json").write_text(c.to_json(sort_keys=True))
+    ds = data.load_dataset(store, c.model, c.data, int(c.seed))
+    policy_lib.save_policy_spec(str(workdir), c.model, ds.normalizer)
+    pol = policy_lib.make_policy(c.model, ds.normalizer)
+    params = jax.jit(pol.init)(jax.random.PRNGKey(0), policy_lib.example_batch(c.model, 1))
+    manager = checkpoint.make_manager(str(workdir), async_save=False)
+    checkpoint.save(manager, 1, params, {"unused": np.zeros(1)}, params, {"val_loss": 1.0})
+    manager.wait_until_finished()
+    manager.close()
+    return str(workdir), ds
+
+
+def test_the_cli_scores_both_splits_of_the_runs_store(run, tmp_path, capsys):
+    workdir, ds = run
+    out = tmp_path / "open_loop.json"
+    assert open_loop.main(["--workdir", workdir, "--frames", "6", "--batch_size", "4",
+                           "--json", str(out)]) == 0  # fmt: skip
+    result = json.loads(out.read_text())
+    assert result["train"]["frames"] == 6
+    assert result["val"]["frames"] == min(6, len(ds.val_frames))
+    for split in ("train", "val"):
+        assert result[split]["pointflow_mm"] > 0 and result[split]["left"]["next_keypose_mm"] > 0
+    assert "| val |" in capsys.readouterr().out
+
+
+def test_a_directory_without_a_run_is_an_error_line(tmp_path, capsys):
+    assert open_loop.main(["--workdir", str(tmp_path)]) == 2
+    assert "not a training run" in capsys.readouterr().err
