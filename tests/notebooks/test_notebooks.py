@@ -97,12 +97,23 @@ def interfaces(quickstart, workdir, cache_dir):
     return execute("02_interfaces.ipynb", workdir, cache_dir)
 
 
-def test_notebooks_are_stored_without_outputs():
+MAX_STORED_BYTES = 5_000_000
+
+
+def test_notebooks_are_stored_executed_at_full_size():
+    """A reader of the repository sees every output of a full-size run: each code cell
+    ran, in order, in one kernel, not in tiny mode, and the file stays a few MB."""
     for path in sorted(NOTEBOOKS.glob("*.ipynb")):
         notebook = nbformat.read(path, as_version=4)
-        for cell in notebook.cells:
-            if cell.cell_type == "code":
-                assert cell.outputs == [] and cell.execution_count is None, path.name
+        code = [cell for cell in notebook.cells if cell.cell_type == "code"]
+        assert [c.execution_count for c in code] == list(range(1, len(code) + 1)), path.name
+        errors = [o for c in code for o in c.outputs if o.output_type == "error"]
+        assert not errors, (path.name, errors[:1])
+        text = "".join(o.get("text", "") for c in code for o in c.outputs)
+        assert "tiny: False" in text, path.name
+        assert path.stat().st_size < MAX_STORED_BYTES, path.name
+    assert displayed(nbformat.read(NOTEBOOKS / "01_quickstart.ipynb", as_version=4),
+                         "image/png") >= 3  # fmt: skip
 
 
 def test_quickstart_runs_the_pipeline(quickstart, workdir):
