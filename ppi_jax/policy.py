@@ -359,22 +359,32 @@ def check_finite_inputs(obs: dict) -> jax.Array:
     return jnp.all(jnp.stack([per_input[k] for k in names]), axis=0)
 
 
-def interpolate_to_keypose(current, target, horizon: int):
-    """Straight-line/slerp chunk from the current pose to a keypose.
+# Speed of the keyframe-only ablation's stand-in planner, metres of hand target per control
+# step: the experts' fastest (lift_ball's stored actions: median 1.4 cm, at most 3.1 cm).
+KEYPOSE_STEP = 0.03
 
-    The keyframe-only ablation has no continuous head; its chunk moves the hand
-    from ``current`` to the first predicted keypose, a stand-in for the motion
-    planner keyframe policies use. Index 0 is the current pose.
+
+def interpolate_to_keypose(current, target, horizon: int, step: float = KEYPOSE_STEP):
+    """A chunk that moves each hand from its current pose to a keypose and holds it there.
+
+    The keyframe-only ablation has no continuous head; this chunk is the stand-in for the
+    motion planner keyframe policies use. Each arm arrives after ``ceil(distance / step)``
+    control steps (at least 1, at most ``horizon - 1``), interpolating its position
+    linearly and its orientation by slerp, then holds the keypose; its openness switches to
+    the keypose's at arrival, so a closed-loop rollout that executes only the first steps
+    of each chunk still grasps once the hand is there. Index 0 is the current pose.
 
     Args:
       current: (B, 2, 8) current poses. target: (B, 2, 8) keyposes.
     Returns:
       (B, 2, horizon, 8).
     """
-    s = jnp.linspace(0.0, 1.0, horizon)[None, None, :, None]
+    dist = jnp.linalg.norm(target[..., :3] - current[..., :3], axis=-1)  # (B, 2)
+    arrival = jnp.clip(jnp.ceil(dist / step), 1.0, float(max(horizon - 1, 1)))
+    t = jnp.arange(horizon, dtype=current.dtype)
+    s = jnp.minimum(t / arrival[..., None], 1.0)[..., None]  # (B, 2, horizon, 1)
     pos = current[..., None, :3] * (1 - s) + target[..., None, :3] * s
     rot = geometry.quat_slerp(current[..., None, 3:7], target[..., None, 3:7], s)
-    # Openness switches when the keypose is reached.
     open_now = jnp.clip(current[..., None, 7], 0.0, 1.0)
     open_ = jnp.where(s[..., 0] < 1.0, open_now, target[..., None, 7])
     return jnp.concatenate([pos, rot, open_[..., None]], axis=-1)

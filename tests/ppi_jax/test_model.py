@@ -333,3 +333,18 @@ def test_pallas_fps_gives_the_same_loss_and_gradients():
         jax.tree.leaves(results["xla"][1]), jax.tree.leaves(results["pallas"][1]), strict=True
     ):
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_keyframe_chunk_reaches_the_keypose_at_planner_speed_and_then_grasps():
+    current = jnp.array([[[0.0, 0.0, 0.0, 0, 0, 0, 1, 1.0], [0.0, 0.0, 0.0, 0, 0, 0, 1, 1.0]]])
+    # Left keypose 10 cm away (4 steps at 3 cm), right one 1 mm away (1 step); both close.
+    target = jnp.array([[[0.1, 0.0, 0.0, 0, 0, 0, 1, 0.0], [0.0, 0.001, 0.0, 0, 0, 0, 1, 0.0]]])
+    chunk = np.asarray(policy_lib.interpolate_to_keypose(current, target, 16))
+    assert chunk.shape == (1, 2, 16, 8)
+    np.testing.assert_allclose(chunk[0, :, 0], current[0], atol=1e-6)  # index 0: now
+    np.testing.assert_allclose(chunk[0, 0, :5, 0], [0.0, 0.025, 0.05, 0.075, 0.1], atol=1e-6)
+    np.testing.assert_allclose(chunk[0, :, 4:, :3], np.broadcast_to(target[0, :, None, :3],
+                                                                    (2, 12, 3)), atol=1e-6)  # fmt: skip
+    # The hand closes when it arrives (step 4 left, 1 right), inside an 8-step replan.
+    np.testing.assert_array_equal(chunk[0, 0, :, 7], [1.0] * 4 + [0.0] * 12)
+    np.testing.assert_array_equal(chunk[0, 1, :, 7], [1.0] + [0.0] * 15)
