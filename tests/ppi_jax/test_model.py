@@ -343,8 +343,8 @@ def test_the_keyframe_chunk_reaches_the_keypose_at_planner_speed_and_then_grasps
     assert chunk.shape == (1, 2, 16, 8)
     np.testing.assert_allclose(chunk[0, :, 0], current[0], atol=1e-6)  # index 0: now
     np.testing.assert_allclose(chunk[0, 0, :5, 0], [0.0, 0.025, 0.05, 0.075, 0.1], atol=1e-6)
-    np.testing.assert_allclose(chunk[0, :, 4:, :3], np.broadcast_to(target[0, :, None, :3],
-                                                                    (2, 12, 3)), atol=1e-6)  # fmt: skip
+    held = np.broadcast_to(target[0, :, None, :3], (2, 12, 3))
+    np.testing.assert_allclose(chunk[0, :, 4:, :3], held, atol=1e-6)
     # The hand closes when it arrives (step 4 left, 1 right), inside an 8-step replan.
     np.testing.assert_array_equal(chunk[0, 0, :, 7], [1.0] * 4 + [0.0] * 12)
     np.testing.assert_array_equal(chunk[0, 1, :, 7], [1.0] + [0.0] * 15)
