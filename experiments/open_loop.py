@@ -34,23 +34,13 @@ def pick_frames(frames: np.ndarray, num: int, seed: int) -> np.ndarray:
     return np.sort(rng.choice(frames, size=num, replace=False))
 
 
-def arm_errors(predicted: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(B, 2, K, >=7) keyposes -> per-arm position error (m) and rotation error (rad),
-    each (B, 2, K)."""
-    from ppi_jax import geometry
-
-    pos = np.linalg.norm(predicted[..., :3] - true[..., :3], axis=-1)
-    qa = geometry.quat_normalize(np.asarray(predicted[..., 3:7], np.float32))
-    qb = geometry.quat_normalize(np.asarray(true[..., 3:7], np.float32))
-    return pos, np.asarray(geometry.quat_angle_between(qa, qb), np.float64)
-
-
 def split_errors(predicted: dict, batch: dict) -> dict:
     """Medians of one split's predictions against its labels (mm and degrees)."""
     from ppi_jax import evaluation
 
     flow = evaluation.pointflow_error(predicted["pointflow"], batch["pointflow"])  # (B,)
-    pos, rot = arm_errors(np.asarray(predicted["keyposes"]), np.asarray(batch["keyposes"]))
+    # (B, 2, K) per arm and keyframe
+    pos, rot = evaluation.keypose_arm_errors(predicted["keyposes"], batch["keyposes"])
     out = {"frames": int(flow.shape[0]), "pointflow_mm": float(1e3 * np.median(flow))}
     for a, arm in enumerate(ARMS):
         out[arm] = {

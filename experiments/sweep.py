@@ -311,8 +311,9 @@ def train_machine(workdir: str, trained_here: bool) -> str | None:
     there by the process that did (None for a run dir without the record)."""
     file = os.path.join(workdir, MACHINE_RECORD)
     if trained_here:
-        errors.write_json_atomic(file, {"train": machine()}, indent=2)
-        return machine()
+        here = machine()
+        errors.write_json_atomic(file, {"train": here}, indent=2)
+        return here
     if not os.path.exists(file):
         return None
     return errors.read_json(file, "the record of the run's training machine").get("train")
@@ -358,10 +359,14 @@ def scene_key(config, variant: str, episodes: int, trained: dict) -> dict:
             "commit": commit()}  # fmt: skip
 
 
+def scene_record_path(workdir: str, variant: str) -> str:
+    return os.path.join(workdir, SCENE_RECORDS, f"{variant}.json")
+
+
 def kept_scene(workdir: str, key: dict) -> dict | None:
     """The fields of a scene evaluated earlier with the same ``key`` (``<workdir>/
     scene_evals/<variant>.json``), or None: an interrupted cell keeps its finished scenes."""
-    file = os.path.join(workdir, SCENE_RECORDS, f"{key['variant']}.json")
+    file = scene_record_path(workdir, key["variant"])
     if not os.path.exists(file):
         return None
     record = errors.read_json(file, "an earlier scene evaluation")
@@ -404,7 +409,7 @@ def evaluate_scenes(config, workdir: str, scene_variants, episodes: int, log=pri
         )  # fmt: skip
         out[variant] = {**eval_fields(result["summary"]), "seed": scene_seed(config),
                         "wall_s": round(result["wall_s"], 1)}  # fmt: skip
-        errors.write_json_atomic(os.path.join(workdir, SCENE_RECORDS, f"{variant}.json"),
+        errors.write_json_atomic(scene_record_path(workdir, variant),
                                  {"key": key, "fields": out[variant]}, indent=2)  # fmt: skip
         s = result["summary"]
         log(f"  {variant}: {100 * s['success_rate']:.1f}% ({s['successes']}/{episodes}) "

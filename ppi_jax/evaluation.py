@@ -115,23 +115,36 @@ def pointflow_error(predicted: np.ndarray, true: np.ndarray) -> np.ndarray:
     return np.linalg.norm(predicted - true, axis=-1).mean(axis=(-1, -2))
 
 
+def keypose_arm_errors(predicted: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position and rotation error of hand poses, per pose.
+
+    Args:
+      predicted, true: (..., D) poses ``[x, y, z, qx, qy, qz, qw, ...]``, D >= 7, with the
+        same leading shape.
+    Returns:
+      (pos (...), rot (...)): the Euclidean distance and the rotation angle in [0, pi]
+      between the orientations.
+    """
+    predicted, true = np.asarray(predicted, np.float64), np.asarray(true, np.float64)
+    if predicted.shape[:-1] != true.shape[:-1] or min(predicted.shape[-1], true.shape[-1]) < 7:
+        raise ValueError(f"keypose shapes must be (..., >=7) alike: {predicted.shape}, "
+                         f"{true.shape}")  # fmt: skip
+    pos = np.linalg.norm(predicted[..., :3] - true[..., :3], axis=-1)
+    qa = geometry.quat_normalize(predicted[..., 3:7].astype(np.float32))
+    qb = geometry.quat_normalize(true[..., 3:7].astype(np.float32))
+    rot = np.asarray(geometry.quat_angle_between(qa, qb), np.float64)
+    return pos, rot
+
+
 def keypose_errors(predicted: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Position and rotation error of hand poses, averaged over the arm axis.
 
     Args:
       predicted, true: (..., 2, D) poses ``[x, y, z, qx, qy, qz, qw, ...]``, D >= 7.
     Returns:
-      (pos (...), rot (...)): mean over the 2 arms of the Euclidean distance and of
-      the rotation angle in [0, pi] between the orientations.
+      (pos (...), rot (...)): mean over the 2 arms of :func:`keypose_arm_errors`.
     """
-    predicted, true = np.asarray(predicted, np.float64), np.asarray(true, np.float64)
-    if predicted.shape[:-1] != true.shape[:-1] or min(predicted.shape[-1], true.shape[-1]) < 7:
-        raise ValueError(f"keypose shapes must be (..., 2, >=7) alike: {predicted.shape}, "
-                         f"{true.shape}")  # fmt: skip
-    pos = np.linalg.norm(predicted[..., :3] - true[..., :3], axis=-1)
-    qa = geometry.quat_normalize(predicted[..., 3:7].astype(np.float32))
-    qb = geometry.quat_normalize(true[..., 3:7].astype(np.float32))
-    rot = np.asarray(geometry.quat_angle_between(qa, qb), np.float64)
+    pos, rot = keypose_arm_errors(predicted, true)
     return pos.mean(axis=-1), rot.mean(axis=-1)
 
 
