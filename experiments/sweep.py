@@ -470,6 +470,22 @@ def enable_compile_cache(runs_dir: str) -> str:
     return path
 
 
+def make_stores(cells: list[Cell], episodes: int, log=print) -> int:
+    """Makes (or completes) the demonstration store of every cell, once per store path."""
+    from experiments import train as trainer
+
+    done = set()
+    for cell in cells:
+        config = cell_config(cell, episodes)
+        if config.data.path in done:
+            continue
+        start = time.perf_counter()
+        trainer.ensure_demos(config, log=log)
+        done.add(config.data.path)
+        log(f"{cell.task}: store {config.data.path} ready ({_fmt_s(time.perf_counter() - start)})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ppi_jax import presets
 
@@ -504,6 +520,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", default=RUNS_DIR, help=f"run directories (default {RUNS_DIR})")
     p.add_argument("--retry_failed", action="store_true", help="rerun cells that failed")
     p.add_argument("--dry_run", action="store_true", help="list the cells left and stop")
+    p.add_argument("--demos_only", action="store_true",
+                   help="make the demonstration stores of the cells left and stop (so that "
+                   "several sweep processes of one task can then train side by side)")  # fmt: skip
     return p
 
 
@@ -558,6 +577,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO
     enable_compile_cache(args.runs)
     print(f"code: {commit()}")
+    if args.demos_only:
+        return make_stores(left, args.episodes)
     failures = 0
     for i, cell in enumerate(left, 1):
         print(f"[{i}/{len(left)}] {cell.name}: start", flush=True)

@@ -20,6 +20,8 @@ line and exit status 2 (``ppi_jax.errors``); a traceback means a bug.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import math
 import os
 import sys
@@ -164,19 +166,43 @@ def with_epoch_budget(config):
     return out
 
 
+@contextlib.contextmanager
+def store_lock(path: str):
+    """Holds an exclusive lock on ``<path>.lock`` (``fcntl.flock``): processes that
+    make the same store take turns instead of appending episodes side by side."""
+    parent = os.path.dirname(os.path.abspath(path))
+    os.makedirs(parent, exist_ok=True)
+    with open(os.path.abspath(path).rstrip(os.sep) + ".lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def ensure_demos(config, env=None, log=print) -> None:
-    """Generates (or completes) the demonstration store when it is short of episodes."""
+    """Generates (or completes) the demonstration store when it is short of episodes.
+
+    Under :func:`store_lock`: a second process wanting the same store waits, then
+    finds it complete.
+    """
+    path, d = config.data.path, config.demos
+    if committed_episodes(path) >= d.num_episodes or not d.generate:
+        return
+    with store_lock(path):
+        _make_demos(config, env, log)
+
+
+def _make_demos(config, env, log) -> None:
     path, d = config.data.path, config.demos
     have = committed_episodes(path)
-    if have >= d.num_episodes or not d.generate:
+    if have >= d.num_episodes:
         return
     from envs_mjx import demos, registry
 
     env = env or registry.load(config.task, num_points=d.num_points)
     log(f"generating {d.num_episodes} {config.task} demonstrations into {path} (have {have})")
     start = time.perf_counter()
-    parent = os.path.dirname(os.path.abspath(path))
-    os.makedirs(parent, exist_ok=True)
     summary = demos.generate_demos(
         env, path, d.num_episodes, seed=d.seed, batch=d.batch, settle_steps=d.settle_steps
     )

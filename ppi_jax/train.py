@@ -348,13 +348,42 @@ def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [] if a == b else [prefix.rstrip(".")]
 
 
+def _with_defaults(old: dict, reference: dict) -> dict:
+    """``old`` with the keys it lacks taken from ``reference`` (nested dicts merged)."""
+    out = dict(old)
+    for key, value in reference.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(out[key], dict) and isinstance(value, dict):
+            out[key] = _with_defaults(out[key], value)
+    return out
+
+
+def resume_reference(old) -> dict:
+    """The trainer's defaults for a stored config's preset and variant, as
+    ``_config_for_resume`` lays them out: what a key means in a run whose config was
+    written before the key existed (a new key's default keeps the old behaviour)."""
+    ref = default_config()
+    model = old.get("model", {})
+    preset, variant = model.get("preset"), model.get("variant")
+    if preset in presets.PRESETS and variant in presets.VARIANTS:
+        ref.model = presets.model_config(preset, variant)
+    return _config_for_resume(ref)
+
+
 def write_config(workdir: str, config) -> None:
-    """Writes ``config.json``; on resume, refuses a config that changes the run."""
+    """Writes ``config.json``; on resume, refuses a config that changes the run.
+
+    A key that the stored config lacks (written by code older than the key) counts as
+    its default, so adding a config key with a behaviour-keeping default does not lock
+    earlier runs out of resuming.
+    """
     path = os.path.join(workdir, "config.json")
     new = json.loads(config.to_json(sort_keys=True))
     if os.path.exists(path) and os.path.isdir(checkpoint.checkpoint_dir(workdir)):
         old = ml_collections.ConfigDict(errors.read_json(path, "the run's config"))
-        changed = _diff_keys(_config_for_resume(old), _config_for_resume(config))
+        stored = _with_defaults(_config_for_resume(old), resume_reference(old))
+        changed = _diff_keys(stored, _config_for_resume(config))
         if changed:
             raise errors.ConfigError(
                 f"{workdir} holds a run with a different config (changed: {changed}); "

@@ -159,6 +159,28 @@ def test_the_changed_config_refusal_is_a_config_error(tmp_path):
         train.write_config(workdir, config)
 
 
+def test_a_key_the_stored_config_lacks_counts_as_its_default(tmp_path):
+    """A run written before a config key existed resumes when the key keeps its default,
+    and is refused when the new config sets another value."""
+    config = train.default_config()
+    config.data.path = "x.zarr"
+    workdir = str(tmp_path / "run")
+    os.makedirs(checkpoint.checkpoint_dir(workdir))
+    train.write_config(workdir, config)
+    path = os.path.join(workdir, "config.json")
+    with open(path) as f:
+        stored = json.load(f)
+    del stored["model"]["point_features"], stored["train"]["proprio_noise"]
+    with open(path, "w") as f:
+        json.dump(stored, f)
+    train.write_config(workdir, config)  # defaults: resumes
+    with open(path, "w") as f:
+        json.dump(stored, f)
+    config.model.point_features = "none"
+    with pytest.raises(errors.ConfigError, match=r"changed: \['model.point_features'\]"):
+        train.write_config(workdir, config)
+
+
 # -------------------------------------------------------------- experiments.evaluate
 @pytest.fixture(scope="module")
 def toy_env():

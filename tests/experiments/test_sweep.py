@@ -91,6 +91,21 @@ def test_dry_run_lists_the_cells_left(tmp_path, capsys):
     assert "cpu/push_box/ppi/seed0" in out and "lift_ball/ppi" not in out.split("\n", 1)[1]
 
 
+def test_demos_only_makes_each_store_once_and_trains_nothing(tmp_path, monkeypatch):
+    from experiments import train as trainer
+
+    made = []
+    monkeypatch.setattr(trainer, "ensure_demos", lambda config, log=print: made.append(
+        (config.task, config.data.path)))  # fmt: skip
+    monkeypatch.setattr(sweep, "run_cell", lambda *a, **k: pytest.fail("trained a cell"))
+    argv = ["--tasks", "lift_ball", "push_box", "--variants", "ppi", "keyframe", "--seeds"]
+    argv += ["0", "1", "--results", str(tmp_path), "--runs", str(tmp_path / "runs")]
+    argv += ["--demos_only"]
+    assert sweep.main(argv) == 0
+    assert [task for task, _ in made] == ["lift_ball", "push_box"]
+    assert made[0][1] != made[1][1]
+
+
 def test_corrupt_results_file_is_named(tmp_path):
     cell = sweep.Cell("lift_ball", "ppi", "cpu", 0)
     path = sweep.result_path(str(tmp_path), cell)
