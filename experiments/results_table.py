@@ -34,6 +34,7 @@ START, END = "<!-- results:start -->", "<!-- results:end -->"
 README = "README.md"
 DETAILS = os.path.join("docs", "results.md")
 CHART = os.path.join("docs", "images", "results.png")
+ABLATION_CHART = os.path.join("docs", "images", "ablations.png")
 PRESET_ORDER = ("cpu", "cpu_long", "simple", "paper", "paper_long")
 VARIANT_ORDER = ("ppi", "continuous_on_pointflow", "continuous_on_keypose", "keyframe",
                  "continuous")  # fmt: skip
@@ -249,7 +250,105 @@ def overview(records) -> str:
     scenes = generalisation(records)
     if scenes:
         lines += ["", scenes]
+    for preset in ablation_presets(by_preset):
+        lines += ["", ablation_table(preset, by_preset[preset])]
+    if ablation_presets(by_preset):
+        lines += ["", f"![success per ablation variant and task]({ABLATION_CHART})"]
     return "\n".join(lines)
+
+
+def ablation_presets(by_preset: dict) -> list[str]:
+    """Presets (untagged) with at least one ablation cell besides ``ppi``, in order."""
+    return [p for p in sorted(by_preset, key=preset_order)
+            if "+" not in p and any(k[1] != "ppi" for k in by_preset[p])]  # fmt: skip
+
+
+def ablation_table(preset: str, cells: dict) -> str:
+    """Markdown: success % per variant (rows) and task (columns) at one preset; per variant
+    its mean over the tasks it has run and, on those same tasks, full PPI's mean here and
+    both means in the paper (its ablation table: the best checkpoint, full PPI's too)."""
+    tasks = [t for t, _ in paper_results.TASKS]
+    summaries = {k: summarize_seeds(v) for k, v in cells.items()}
+    seeds = sorted({s["seeds"] for s in summaries.values() if s["status"] != "failed"})
+    header = ["variant", *(short for _, short in paper_results.TASKS), "mean (tasks run)",
+              "ppi, same tasks", "paper, same tasks", "paper ppi, same tasks"]  # fmt: skip
+    lines = [
+        f"Ablations at `{preset}` (success %, {'/'.join(map(str, seeds))} seed(s) per cell, "
+        "the mean over seeds; the paper's: best checkpoint):",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+
+    def done(task, variant):
+        s = summaries.get((task, variant))
+        return s is not None and s["status"] != "failed"
+
+    def mean(values):
+        values = list(values)
+        return sum(values) / len(values)
+
+    best = paper_results.BEST_CHECKPOINT
+    for variant in VARIANT_ORDER:
+        row = [f"`{variant}`"]
+        for task in tasks:
+            s = summaries.get((task, variant))
+            row.append("" if s is None else "failed" if s["status"] == "failed" else
+                       _pct(s["mean"]))  # fmt: skip
+        ran = [t for t in tasks if done(t, variant)]
+        if not ran:
+            continue
+        both = [t for t in ran if done(t, "ppi")]
+        ppi_here = (_pct(mean(summaries[(t, "ppi")]["mean"] for t in both))
+                    + ("" if len(both) == len(ran) else f" ({len(both)} of {len(ran)})")
+                    if both else "")  # fmt: skip
+        row += [f"{_pct(mean(summaries[(t, variant)]['mean'] for t in ran))} ({len(ran)} of 7)",
+                ppi_here, f"{mean(best[variant][t] for t in ran):.1f}",
+                f"{mean(best['ppi'][t] for t in ran):.1f}"]  # fmt: skip
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def plot_ablations(records, path: str = ABLATION_CHART) -> str | None:
+    """Grouped bars: success per variant per task (95 % whiskers) at the first ablation
+    preset, the paper's best checkpoint as a black tick on each bar's slot."""
+    from matplotlib.figure import Figure
+
+    by_preset = group(records)
+    presets = ablation_presets(by_preset)
+    if not presets:
+        return None
+    cells = by_preset[presets[0]]
+    variants = [v for v in VARIANT_ORDER if any(k[1] == v for k in cells)]
+    tasks = [t for t, _ in paper_results.TASKS]
+    width = 0.8 / len(variants)
+    fig = Figure(figsize=(10, 3.8))
+    ax = fig.add_subplot()
+    for i, variant in enumerate(variants):
+        xs, heights, lows, highs = [], [], [], []
+        for j, task in enumerate(tasks):
+            x = j + (i - (len(variants) - 1) / 2) * width
+            paper = paper_results.BEST_CHECKPOINT[variant][task]
+            ax.plot([x - width / 2, x + width / 2], [paper, paper], color="black", linewidth=1.2)
+            recs = cells.get((task, variant))
+            s = summarize_seeds(recs) if recs else None
+            if s is None or s["status"] == "failed":
+                continue
+            xs.append(x)
+            heights.append(100 * s["mean"])
+            lows.append(100 * (s["mean"] - s["ci95"][0]))
+            highs.append(100 * (s["ci95"][1] - s["mean"]))
+        ax.bar(xs, heights, width, yerr=[lows, highs], capsize=2, label=variant)
+    ax.plot([], [], color="black", linewidth=1.2, label="paper (best checkpoint)")
+    ax.set_xticks(range(len(tasks)))
+    ax.set_xticklabels([short for _, short in paper_results.TASKS])
+    ax.set_ylabel(f"success (%), {presets[0]} preset")
+    ax.set_ylim(0, 105)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
 
 
 def generalisation(records) -> str:
@@ -432,6 +531,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.chart:
         plot(records, args.chart)
+        plot_ablations(records, os.path.join(os.path.dirname(args.chart), "ablations.png"))
     if args.write_readme:
         for path, section in pages.items():
             with open(path, "w") as f:

@@ -151,3 +151,25 @@ def test_milestones_are_the_mean_share_over_seeds_in_the_tasks_order():
             for i, (b, p) in enumerate(((0.3, 0.4), (0.5, 0.2)))]  # fmt: skip
     assert results_table.format_milestones(recs) == "broom_grasped 40.0, pan_grasped 30.0"
     assert results_table.format_milestones([_record("lift_ball")]) == ""
+
+
+def test_ablation_rows_compare_each_variant_with_ppi_on_the_tasks_it_ran():
+    recs = [_record("push_box", rate=0.9), _record("lift_ball", rate=0.7),
+            _record("lift_ball", "continuous", rate=0.2),
+            _record("lift_ball", "keyframe", seed=0, rate=0.3),
+            _record("lift_ball", "keyframe", seed=1, rate=0.5),
+            _record("push_box", "keyframe", status="failed")]  # fmt: skip
+    lines = results_table.overview(recs).splitlines()
+    rows = {ln.split(" | ")[0][2:]: ln.split(" | ") for ln in lines if ln.startswith("| `")}
+    assert list(rows) == ["`ppi`", "`keyframe`", "`continuous`"]  # the paper's order
+    best = paper_results.BEST_CHECKPOINT
+    # continuous ran on lift_ball only: ppi's 70 % there, the paper's 24 and 91.
+    assert rows["`continuous`"][1:3] == ["", "20.0"]
+    assert rows["`continuous`"][-4:] == ["20.0 (1 of 7)", "70.0",
+                                         f"{best['continuous']['lift_ball']:.1f}",
+                                         f"{best['ppi']['lift_ball']:.1f} |"]  # fmt: skip
+    # keyframe: the mean of its two seeds; its failed push_box cell is shown, not averaged.
+    assert rows["`keyframe`"][1:3] == ["failed", "40.0"]
+    assert rows["`keyframe`"][-4] == "40.0 (1 of 7)"
+    assert rows["`ppi`"][-4:-2] == ["80.0 (2 of 7)", "80.0"]
+    assert not results_table.ablation_presets(results_table.group(recs[:2]))
