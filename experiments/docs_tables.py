@@ -24,6 +24,7 @@ PAGE = os.path.join("docs", "benchmarks.md")
 H100_A = os.path.join("benchmarks", "h100_2026-12-14")
 H100_B = os.path.join("benchmarks", "h100_2026-12-14b")
 CPU_A = os.path.join("benchmarks", "cpu_2026-12-22")
+CPU_B = os.path.join("benchmarks", "cpu_2026-12-23")
 
 
 class Source(NamedTuple):
@@ -209,6 +210,10 @@ TABLES: dict[str, Table] = {
     ),
     "profile_grad_h100": Table(
         render_profile, (Source(os.path.join(H100_B, "prof_grad_summary.json"), "cbe072d"),)
+    ),
+    "profile_grad_cpu": Table(
+        lambda records: render_profile(records, top=12),
+        (Source(os.path.join(CPU_B, "profile_grad_cpu_b32.json"), "b936d35"),),
     ),
 }
 
