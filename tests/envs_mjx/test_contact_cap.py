@@ -46,6 +46,7 @@ def test_cap_sets_the_numeric_and_the_contact_slots(envs):
     assert slots(uncapped) > 8 and slots(capped) == 8  # one condim-3 group
 
 
+@pytest.mark.slow  # CI time: 64 s of physics
 def test_a_cap_above_the_active_contacts_keeps_the_physics(envs):
     ends = {c: _physics(envs[c], 60) for c in envs}
     active = int(jnp.sum(ends[0]._impl.contact.dist < 0))

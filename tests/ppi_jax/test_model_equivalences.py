@@ -4,9 +4,11 @@ test_model.py so that the two test workers of ``--dist loadfile`` share the load
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from test_model import _loss_and_grads
 
 
+@pytest.mark.slow  # CI time: an equivalence of two forms, 50-100 s of compiling
 def test_gather_gradient_modes_give_the_same_float32_gradients():
     # sa_gather_grad only changes how the scatter-add accumulates; in float32 both agree.
     results = {mode: _loss_and_grads(sa_gather_grad=mode)[1] for mode in ("float32", "native")}
@@ -18,6 +20,7 @@ def test_gather_gradient_modes_give_the_same_float32_gradients():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # CI time: an equivalence of two forms, 50-100 s of compiling
 def test_pose_heads_equal_two_separate_heads():
     # PoseHeads runs the position and rotation heads as one vmapped pair; each must equal
     # its own AttentionStack + per-arm MLP on its slice of the stacked parameters (the full

@@ -70,6 +70,7 @@ def _encode(cfg, batch, params=None):
     return params, ctx
 
 
+@pytest.mark.slow  # CI time: an equivalence of two forms, 30-55 s
 def test_box_frame_with_equal_half_extents_is_the_metres_frame_scaled():
     # PointNet++ in box units u = x_n * scale / h: for equal half-extents h a uniform scaling,
     # under which FPS picks the same points and radius r in u is radius r*h in metres.
@@ -90,6 +91,7 @@ def test_box_frame_with_equal_half_extents_is_the_metres_frame_scaled():
     assert float(jnp.max(jnp.abs(c["scene_tokens"] - a["scene_tokens"]))) > 1e-3
 
 
+@pytest.mark.slow  # CI time: an equivalence of two forms, 30-55 s
 def test_arm_pose_heads_equal_four_explicit_stacks():
     # Stack 2*head+arm runs over the whole sequence and reads its own arm's tokens, then a
     # projection and an MLP; openness features are the projected position features.
