@@ -365,17 +365,14 @@ KEYPOSE_STEP = 0.03
 
 
 def interpolate_to_keypose(current, target, horizon: int, step: float = KEYPOSE_STEP):
-    """A chunk that moves both hands from their current poses to their keyposes and holds.
+    """A chunk that moves each hand from its current pose to a keypose and holds it there.
 
     The keyframe-only ablation has no continuous head; this chunk is the stand-in for the
-    motion planner keyframe policies use. Both arms arrive together, after ``ceil(d /
-    step)`` control steps for the larger distance ``d`` of the two (at least 1, at most
-    ``horizon - 1``), interpolating positions linearly and orientations by slerp on one
-    schedule, then hold their keyposes: a hand-to-hand offset that the keyposes keep (an
-    object held by both hands) stays fixed along the way instead of being pulled apart by
-    two arrival times. The openness switches to the keypose's at arrival, so a closed-loop
-    rollout that executes only the first steps of each chunk still grasps once the hands
-    are there. Index 0 is the current pose.
+    motion planner keyframe policies use. Each arm arrives after ``ceil(distance / step)``
+    control steps (at least 1, at most ``horizon - 1``), interpolating its position
+    linearly and its orientation by slerp, then holds the keypose; its openness switches to
+    the keypose's at arrival, so a closed-loop rollout that executes only the first steps
+    of each chunk still grasps once the hand is there. Index 0 is the current pose.
 
     Args:
       current: (B, 2, 8) current poses. target: (B, 2, 8) keyposes.
@@ -383,7 +380,6 @@ def interpolate_to_keypose(current, target, horizon: int, step: float = KEYPOSE_
       (B, 2, horizon, 8).
     """
     dist = jnp.linalg.norm(target[..., :3] - current[..., :3], axis=-1)  # (B, 2)
-    dist = jnp.broadcast_to(jnp.max(dist, axis=-1, keepdims=True), dist.shape)  # together
     arrival = jnp.clip(jnp.ceil(dist / step), 1.0, float(max(horizon - 1, 1)))
     t = jnp.arange(horizon, dtype=current.dtype)
     s = jnp.minimum(t / arrival[..., None], 1.0)[..., None]  # (B, 2, horizon, 1)

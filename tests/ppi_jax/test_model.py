@@ -337,7 +337,7 @@ def test_pallas_fps_gives_the_same_loss_and_gradients():
 
 def test_the_keyframe_chunk_reaches_the_keypose_at_planner_speed_and_then_grasps():
     current = jnp.array([[[0.0, 0.0, 0.0, 0, 0, 0, 1, 1.0], [0.0, 0.0, 0.0, 0, 0, 0, 1, 1.0]]])
-    # Left keypose 10 cm away (4 steps at 3 cm), right one 1 mm away; both close.
+    # Left keypose 10 cm away (4 steps at 3 cm), right one 1 mm away (1 step); both close.
     target = jnp.array([[[0.1, 0.0, 0.0, 0, 0, 0, 1, 0.0], [0.0, 0.001, 0.0, 0, 0, 0, 1, 0.0]]])
     chunk = np.asarray(policy_lib.interpolate_to_keypose(current, target, 16))
     assert chunk.shape == (1, 2, 16, 8)
@@ -345,30 +345,6 @@ def test_the_keyframe_chunk_reaches_the_keypose_at_planner_speed_and_then_grasps
     np.testing.assert_allclose(chunk[0, 0, :5, 0], [0.0, 0.025, 0.05, 0.075, 0.1], atol=1e-6)
     held = np.broadcast_to(target[0, :, None, :3], (2, 12, 3))
     np.testing.assert_allclose(chunk[0, :, 4:, :3], held, atol=1e-6)
-    # Both hands arrive at step 4 (the far one's time) and close then, inside an 8-step replan.
-    for arm in (0, 1):
-        np.testing.assert_array_equal(chunk[0, arm, :, 7], [1.0] * 4 + [0.0] * 12)
-
-
-def test_the_keyframe_chunk_moves_the_offset_between_the_hands_in_a_straight_line():
-    """Both hands hold the ball and lift it 20 cm, the right one also settling 3 cm: the
-    offset between the hands goes straight from its start to its end (one schedule for
-    both arms), instead of being pulled sideways by two arrival times."""
-    left, right = jnp.array([0.3, -0.1, 0.1]), jnp.array([0.3, 0.1, 0.1])
-    lift = jnp.array([0.05, 0.02, 0.2])
-    quat, closed = jnp.array([0.0, 0, 0, 1]), jnp.array([0.0])
-    current = jnp.stack(
-        [
-            jnp.concatenate([left, quat, closed]),
-            jnp.concatenate([right + jnp.array([0.0, 0.0, 0.03]), quat, closed]),
-        ]
-    )
-    target = current.at[:, :3].add(jnp.stack([lift, lift]))
-    target = target.at[1, 2].add(-0.03)  # the right hand also settles 3 cm: a longer move
-    chunk = np.asarray(policy_lib.interpolate_to_keypose(current[None], target[None], 16))[0]
-    offset = chunk[1, :, :3] - chunk[0, :, :3]
-    start, end = offset[0], offset[-1]
-    # Linear on one schedule: every offset lies on the segment from start to end, in order.
-    s = (offset - start) @ (end - start) / np.sum((end - start) ** 2)
-    np.testing.assert_allclose(offset, start + s[:, None] * (end - start), atol=1e-6)
-    assert np.all(np.diff(s) >= -1e-6) and s[-1] == pytest.approx(1.0)
+    # The hand closes when it arrives (step 4 left, 1 right), inside an 8-step replan.
+    np.testing.assert_array_equal(chunk[0, 0, :, 7], [1.0] * 4 + [0.0] * 12)
+    np.testing.assert_array_equal(chunk[0, 1, :, 7], [1.0] + [0.0] * 15)
