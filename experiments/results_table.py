@@ -250,9 +250,10 @@ def overview(records) -> str:
     scenes = generalisation(records)
     if scenes:
         lines += ["", scenes]
-    for preset in ablation_presets(by_preset):
+    ablations = ablation_presets(by_preset)
+    for preset in ablations:
         lines += ["", ablation_table(preset, by_preset[preset])]
-    if ablation_presets(by_preset):
+    if ablations:
         lines += ["", f"![success per ablation variant and task]({ABLATION_CHART})"]
     return "\n".join(lines)
 
@@ -309,6 +310,12 @@ def ablation_table(preset: str, cells: dict) -> str:
     return "\n".join(lines)
 
 
+def bar_and_whiskers(summary: dict) -> tuple[float, float, float]:
+    """A done summary's success (%) and the distances (%) down and up to its 95 % bounds."""
+    mean, (lo, hi) = summary["mean"], summary["ci95"]
+    return 100 * mean, 100 * (mean - lo), 100 * (hi - mean)
+
+
 def plot_ablations(records, path: str = ABLATION_CHART) -> str | None:
     """Grouped bars: success per variant per task (95 % whiskers) at the first ablation
     preset, the paper's best checkpoint as a black tick on each bar's slot."""
@@ -335,9 +342,8 @@ def plot_ablations(records, path: str = ABLATION_CHART) -> str | None:
             if s is None or s["status"] == "failed":
                 continue
             xs.append(x)
-            heights.append(100 * s["mean"])
-            lows.append(100 * (s["mean"] - s["ci95"][0]))
-            highs.append(100 * (s["ci95"][1] - s["mean"]))
+            for values, value in zip((heights, lows, highs), bar_and_whiskers(s), strict=True):
+                values.append(value)
         ax.bar(xs, heights, width, yerr=[lows, highs], capsize=2, label=variant)
     ax.plot([], [], color="black", linewidth=1.2, label="paper (best checkpoint)")
     ax.set_xticks(range(len(tasks)))
@@ -470,9 +476,8 @@ def plot(records, path: str = CHART) -> str | None:
                 ax.text(j + i * width, 1, "not run" if s is None else "failed", rotation=90,
                         ha="center", va="bottom", fontsize=7)  # fmt: skip
                 continue
-            heights.append(100 * s["mean"])
-            lows.append(100 * (s["mean"] - s["ci95"][0]))
-            highs.append(100 * (s["ci95"][1] - s["mean"]))
+            for values, value in zip((heights, lows, highs), bar_and_whiskers(s), strict=True):
+                values.append(value)
         ax.bar([x + i * width for x in xs], heights, width, yerr=[lows, highs], capsize=3,
                label=f"ppi-jax, {preset}")  # fmt: skip
     ax.bar([x + len(presets) * width for x in xs], [paper_results.PPI_MEAN[t] for t in tasks],

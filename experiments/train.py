@@ -170,9 +170,9 @@ def with_epoch_budget(config):
 def store_lock(path: str):
     """Holds an exclusive lock on ``<path>.lock`` (``fcntl.flock``): processes that
     make the same store take turns instead of appending episodes side by side."""
-    parent = os.path.dirname(os.path.abspath(path))
-    os.makedirs(parent, exist_ok=True)
-    with open(os.path.abspath(path).rstrip(os.sep) + ".lock", "w") as handle:
+    lock = os.path.abspath(path) + ".lock"
+    os.makedirs(os.path.dirname(lock), exist_ok=True)
+    with open(lock, "w") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         try:
             yield
