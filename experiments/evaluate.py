@@ -49,6 +49,14 @@ policy's predicted pointflow and keyposes drawn on the frames they acted on (non
 for the expert). The rollout then also logs every state's geom poses
 (:func:`recording_step_log`), and the frames are ray-cast after it
 (``envs_mjx.video``); logging is output only, so the scores are unchanged.
+
+``--trace K`` keeps the per-step record of the first K episodes of every task and variant
+(``experiments.bridge.traces``): ``OUT/eval/<task>[-<variant>]-trace.npz`` (hand poses, the
+executed actions, object poses, which hand holds which object, at every env step),
+``...-trace.png`` (the tracked object's lift, each gripper's command and hold) and one
+printed line per episode: how high the object went and when, when both hands held it,
+whether a gripper was commanded open while holding. It tells failures apart that success
+and milestones lump together (an object lifted too little against one dropped).
 """
 
 from __future__ import annotations
@@ -76,6 +84,7 @@ from experiments.bridge import (
     ppi_policy,
     write_videos,
 )
+from experiments.bridge import traces as bridge_traces
 from experiments.overrides import parse_override
 from ppi_jax import evaluation
 
@@ -115,6 +124,19 @@ def write_report(out_dir: str, task: str, variant: str, report: dict) -> str:
         json.dump(_jsonable(report), f, indent=1)
     os.replace(path + ".tmp", path)
     return path
+
+
+def write_trace_files(out_dir: str, task: str, variant: str, traces: list[dict],
+                      tracked_object: int) -> str:  # fmt: skip
+    """``OUT/eval/<name>-trace.npz`` and ``.png`` of an evaluation's traces; returns the
+    per-episode summary lines and the paths."""
+    stem = os.path.join(out_dir, "eval", report_name(task, variant) + "-trace")
+    bridge_traces.write_traces(stem + ".npz", traces)
+    bridge_traces.plot_traces(stem + ".png", traces, tracked_object,
+                              title=report_name(task, variant))  # fmt: skip
+    summaries = [bridge_traces.trace_summary(t, tracked_object) for t in traces]
+    text = bridge_traces.format_trace_summaries(summaries, report_name(task, variant))
+    return f"{text}\n  -> {stem}.npz, {stem}.png"
 
 
 def _scaled(value, scale: float, digits: int) -> str:
@@ -222,6 +244,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="write videos of the first K episodes per task/variant to OUT/videos",
     )
     parser.add_argument(
+        "--trace",
+        type=int,
+        default=0,
+        help="write per-step traces of the first K episodes per task/variant to "
+        "OUT/eval/<task>-trace.npz and .png, and print their summaries",
+    )
+    parser.add_argument(
         "--video_format",
         choices=video.VIDEO_FORMATS,
         default="gif",
@@ -287,6 +316,8 @@ def prepare(args) -> dict:
             raise ValueError(f"--{name} must be >= 1, got {value}")
     if args.videos < 0:
         raise ValueError(f"--videos must be >= 0, got {args.videos}")
+    if args.trace < 0:
+        raise ValueError(f"--trace must be >= 0, got {args.trace}")
     which = args.which
     if which is not None and not (which in ("best", "best_success", "latest")
                                   or str(which).isdigit()):  # fmt: skip
@@ -326,7 +357,7 @@ def run(args, prepared: dict | None = None, log=print) -> list[dict]:
             env, policy, params, num_episodes=args.num_episodes, max_steps=max_steps,
             replan_every=s["replan_every"], seed=args.seed, batch_size=args.batch_size,
             settle_steps=s["settle_steps"], rule=s["rule"], progress=not args.no_progress,
-            desc=f"{task}/{variant}", record=args.videos,
+            desc=f"{task}/{variant}", record=args.videos, trace=args.trace,
             cloud="replan" if args.policy == "ppi" else "none",
         )  # fmt: skip
         ppi = args.policy == "ppi"
@@ -363,6 +394,9 @@ def run(args, prepared: dict | None = None, log=print) -> list[dict]:
                 f"{args.video_camera}, {width}x{height}")  # fmt: skip
             write_videos(env, recordings, paths, camera_name=args.video_camera,
                          size=prepared["video_size"], log=log)  # fmt: skip
+        if args.trace:
+            log(write_trace_files(prepared["out_dir"], task, variant, result["traces"],
+                                  int(env.tracked_object)))  # fmt: skip
         reports.append(report)
     log(format_table(reports))
     return reports

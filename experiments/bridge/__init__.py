@@ -5,7 +5,8 @@
   wrapped as an ``envs_mjx.rollout`` policy;
 - :mod:`~experiments.bridge.harness`: the env a run was trained in, its policy as a
   rollout policy, closed-loop episodes in jitted batches and their scores;
-- :mod:`~experiments.bridge.videos`: episode videos with the predicted interfaces drawn.
+- :mod:`~experiments.bridge.videos`: episode videos with the predicted interfaces drawn;
+- :mod:`~experiments.bridge.traces`: per-step traces of episodes (lift, holds, grippers).
 
 The CLIs (``experiments.train``, ``evaluate``, ``sweep``, ...), the benchmarks and the
 notebooks use these names::
@@ -19,7 +20,7 @@ notebooks use these names::
     out["summary"]["success_rate"]
 """
 
-from experiments.bridge import adapter
+from experiments.bridge import adapter, traces
 from experiments.bridge.harness import (
     DEFAULT_BATCH_SIZE,
     DEFAULT_REPLAN_EVERY,
@@ -58,5 +59,6 @@ __all__ = [
     "rollout_policy",
     "recording_step_log",
     "score_episodes",
+    "traces",
     "write_videos",
 ]

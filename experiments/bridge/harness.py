@@ -35,7 +35,8 @@ from tqdm.auto import tqdm
 from envs_mjx import metrics as env_metrics
 from envs_mjx.rollout import IdentityCache, episode_keys, rollout_episodes
 from experiments.bridge import adapter
-from experiments.bridge.videos import episode_recordings, recording_step_log
+from experiments.bridge import traces as traces_lib
+from experiments.bridge.videos import episode_recordings
 from ppi_jax import evaluation
 
 DEFAULT_VARIANT = "default"
@@ -227,6 +228,7 @@ def evaluate_policy(
     progress: bool = False,
     desc: str | None = None,
     record: int = 0,
+    trace: int = 0,
     cloud: str = "replan",
 ) -> dict:
     """Rolls out ``num_episodes`` episodes in batches and scores them.
@@ -262,11 +264,12 @@ def evaluate_policy(
     batch_size = min(int(batch_size or default_batch_size(num_episodes)), num_episodes)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    if isinstance(record, bool) or not isinstance(record, int) or record < 0:
-        raise ValueError(f"record must be an int >= 0, got {record!r}")
-    step_log = recording_step_log if record else env_metrics.ground_truth_step
+    for name, value in (("record", record), ("trace", trace)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+    step_log = traces_lib.step_log_for(bool(record), bool(trace))
     key = jax.random.PRNGKey(seed)
-    parts, successes, recordings = [], 0, []
+    parts, successes, recordings, traces = [], 0, [], []
     start = time.perf_counter()
     first_batch_s = None
     num_batches = math.ceil(num_episodes / batch_size)
@@ -282,6 +285,8 @@ def evaluate_policy(
         result = jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], jax.device_get(result))
         if len(recordings) < record:
             recordings += episode_recordings(result, min(keep, record - len(recordings)))
+        if len(traces) < trace:
+            traces += traces_lib.episode_traces(result, min(keep, trace - len(traces)))
         part = score_episodes(
             result, max_steps=max_steps, tracked_object=int(env.tracked_object),
             settle_steps=settle_steps, rule=rule,
@@ -313,4 +318,6 @@ def evaluate_policy(
     }
     if record:
         out["recordings"] = recordings
+    if trace:
+        out["traces"] = traces
     return out

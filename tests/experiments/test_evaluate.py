@@ -25,7 +25,6 @@ from mujoco import mjx
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "envs_mjx"))
 from test_rollout import make_toy_env  # noqa: E402
 
-from envs_mjx import metrics as env_metrics  # noqa: E402
 from envs_mjx import video  # noqa: E402
 from envs_mjx.camera import CameraSpec  # noqa: E402
 from envs_mjx.rollout import Policy, episode_keys, expert_policy, rollout_episodes  # noqa: E402
@@ -390,16 +389,21 @@ def test_expert_through_the_harness_reproduces_rollout_on_lift_ball():
     expert, steps = expert_policy(env), env.max_episode_steps
     out = bridge.evaluate_policy(
         env, expert, None, num_episodes=3, max_steps=steps, replan_every=10, seed=2024,
-        batch_size=2,
+        batch_size=2, trace=3,
     )  # fmt: skip
     keys = episode_keys(jax.random.PRNGKey(2024), 4)
     # Same logging options as the harness, so the compiled program is shared (logging
     # is output only: tests/envs_mjx/test_metrics.py).
     ref = [
         rollout_episodes(env, expert, None, keys[i : i + 2], steps, 10,
-                         step_log=env_metrics.ground_truth_step, carry_log=True)
+                         step_log=bridge.traces.step_log_for(False, True), carry_log=True)
         for i in (0, 2)
     ]  # fmt: skip
+    for trace in out["traces"]:  # the expert lifts the ball past the line with both hands
+        summary = bridge.traces.trace_summary(trace, int(env.tracked_object))
+        assert summary["both_held_step"] >= 0
+        assert summary["lift_max_both_held"] >= env.config.lift_height
+        assert summary["open_while_held"] == [0, 0]
     for name in ("success", "steps_to_success", "final_success"):
         expected = np.concatenate([np.asarray(r[name]) for r in ref])[:3]
         np.testing.assert_array_equal(out["episodes"][name], expected, err_msg=name)
