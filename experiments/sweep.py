@@ -461,12 +461,16 @@ def enable_compile_cache(runs_dir: str) -> str:
     """JAX's persistent compilation cache for the sweep's cells: cells of one preset
     compile the same training step, and reruns of a task the same rollouts.
 
-    ``$JAX_COMPILATION_CACHE_DIR`` wins when set; otherwise ``<runs>/jax_cache``.
+    A cache the process already has (``$JAX_COMPILATION_CACHE_DIR``, or one a caller set
+    in ``jax.config``, as the test suite does) is kept; otherwise ``<runs>/jax_cache``.
+    Returns the cache's path.
     """
     import jax
 
-    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(runs_dir, "jax_cache")
-    jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    path = os.path.abspath(os.path.join(runs_dir, "jax_cache"))
+    jax.config.update("jax_compilation_cache_dir", path)
     return path
 
 

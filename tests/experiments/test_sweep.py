@@ -260,3 +260,19 @@ def test_an_interrupted_cell_keeps_its_finished_scenes(tmp_path, monkeypatch):
     sweep.evaluate_scenes(config, str(tmp_path), scenes[:1], 6, log=lambda m: None,
                           trained={"step": 10, "best_step": 10})  # fmt: skip
     assert evaluated[3:] == ["lighting_dark", "lighting_dark"]
+
+
+def test_compile_cache_keeps_the_one_the_process_has(tmp_path):
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path / "mine"))
+        assert sweep.enable_compile_cache(str(tmp_path / "runs")) == str(tmp_path / "mine")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "mine")
+        jax.config.update("jax_compilation_cache_dir", None)
+        path = sweep.enable_compile_cache(str(tmp_path / "runs"))
+        assert path == str(tmp_path / "runs" / "jax_cache")
+        assert jax.config.jax_compilation_cache_dir == path
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

@@ -22,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import nbclient
 import nbformat
 import numpy as np
@@ -82,9 +83,9 @@ def workdir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def cache_dir(request):
-    cache = getattr(request.config, "cache", None)
-    return None if cache is None else str(cache.mkdir("jax-compilation-cache"))
+def cache_dir():
+    """The compilation cache of the test processes (tests/conftest.py), for the kernels."""
+    return jax.config.jax_compilation_cache_dir or None
 
 
 @pytest.fixture(scope="module")
