@@ -253,6 +253,9 @@ def overview(records) -> str:
     ablations = ablation_presets(by_preset)
     for preset in ablations:
         lines += ["", ablation_table(preset, by_preset[preset])]
+        findings = ablation_findings(by_preset[preset])
+        if findings:
+            lines += ["", findings]
     if ablations:
         lines += ["", f"![success per ablation variant and task]({ABLATION_CHART})"]
     return "\n".join(lines)
@@ -308,6 +311,47 @@ def ablation_table(preset: str, cells: dict) -> str:
                 f"{mean(best['ppi'][t] for t in ran):.1f}"]  # fmt: skip
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
+
+
+def ablation_findings(cells: dict) -> str:
+    """The facts the ablation table states, in words (generated, like the table): the
+    order of the variants' means over the tasks that all of them ran, beside the paper's
+    order on those tasks, and the cells where an ablation's 95 % interval lies wholly
+    above or below full PPI's on the same task."""
+    summaries = {k: summarize_seeds(v) for k, v in cells.items()}
+    summaries = {k: s for k, s in summaries.items() if s["status"] != "failed"}
+    variants = [v for v in VARIANT_ORDER if any(k[1] == v for k in summaries)]
+    tasks = [t for t, _ in paper_results.TASKS
+             if all((t, v) in summaries for v in variants)]  # fmt: skip
+    if len(variants) < 2 or not tasks:
+        return ""
+    ours = {v: sum(summaries[(t, v)]["mean"] for t in tasks) / len(tasks) for v in variants}
+    paper = {v: sum(paper_results.BEST_CHECKPOINT[v][t] for t in tasks) / len(tasks)
+             for v in variants}  # fmt: skip
+
+    def order(means, scale):
+        ranked = sorted(means, key=lambda v: -means[v])
+        return " > ".join(f"`{v}` {scale * means[v]:.1f}" for v in ranked)
+
+    same = sorted(ours, key=lambda v: -ours[v]) == sorted(paper, key=lambda v: -paper[v])
+    text = (f"Means over the {len(tasks)} task(s) all {len(variants)} variants ran: "
+            f"{order(ours, 100)}; the paper's there (best checkpoint): {order(paper, 1)}"
+            f" ({'the same order' if same else 'another order'}).")  # fmt: skip
+    above, below = [], []
+    for task in tasks:
+        ppi = summaries.get((task, "ppi"))
+        for v in variants[1:]:
+            s = summaries[(task, v)]
+            if s["ci95"][0] > ppi["ci95"][1]:
+                above.append(f"{task} `{v}` {_pct(s['mean'])} against {_pct(ppi['mean'])}")
+            elif s["ci95"][1] < ppi["ci95"][0]:
+                below.append(task)
+    if "ppi" in variants:
+        pairs = len(tasks) * (len(variants) - 1)
+        text += (f" Of the {pairs} (task, ablation) pairs, {len(below)} lie below full "
+                 f"PPI's 95 % interval and {len(above)} above it"
+                 + (f" ({'; '.join(above)})" if above else "") + ".")  # fmt: skip
+    return text
 
 
 def bar_and_whiskers(summary: dict) -> tuple[float, float, float]:

@@ -173,3 +173,25 @@ def test_ablation_rows_compare_each_variant_with_ppi_on_the_tasks_it_ran():
     assert rows["`keyframe`"][-4] == "40.0 (1 of 7)"
     assert rows["`ppi`"][-4:-2] == ["80.0 (2 of 7)", "80.0"]
     assert not results_table.ablation_presets(results_table.group(recs[:2]))
+
+
+def test_ablation_findings_give_the_order_and_the_cells_outside_ppis_interval():
+    # 200 episodes: 70 % (63-76) and 20 % (15-26) are apart, 70 % and 66 % overlap.
+    recs = [_record("lift_ball", rate=0.70), _record("push_box", rate=0.20),
+            _record("lift_ball", "continuous", rate=0.20),
+            _record("push_box", "continuous", rate=0.70),
+            _record("lift_ball", "keyframe", rate=0.66),
+            _record("push_box", "keyframe", rate=0.20),
+            _record("pick_laptop", "keyframe", rate=0.99)]  # fmt: skip
+    cells = results_table.group(recs)["cpu"]
+    text = results_table.ablation_findings(cells)
+    best = paper_results.BEST_CHECKPOINT
+    # pick_laptop has no ppi or continuous cell: the means are over ball and box only
+    assert text.startswith("Means over the 2 task(s) all 3 variants ran: `ppi` 45.0 > "
+                           "`continuous` 45.0 > `keyframe` 43.0; the paper's there")  # fmt: skip
+    paper = {v: (best[v]["lift_ball"] + best[v]["push_box"]) / 2
+             for v in ("ppi", "keyframe", "continuous")}  # fmt: skip
+    assert f"`keyframe` {paper['keyframe']:.1f}" in text
+    assert "Of the 4 (task, ablation) pairs, 1 lie below full PPI's 95 % interval and 1 " in text
+    assert "(push_box `continuous` 70.0 against 20.0)" in text
+    assert results_table.ablation_findings(results_table.group(recs[:2])["cpu"]) == ""
