@@ -34,14 +34,23 @@ def pick_frames(frames: np.ndarray, num: int, seed: int) -> np.ndarray:
     return np.sort(rng.choice(frames, size=num, replace=False))
 
 
+INTERFACES = ("keyposes", "pointflow")
+
+
 def split_errors(predicted: dict, batch: dict) -> dict:
-    """Medians of one split's predictions against its labels (mm and degrees)."""
+    """Medians of one split's predictions against its labels (mm and degrees); an
+    interface the variant does not predict (absent from ``predicted``) is None."""
     from ppi_jax import evaluation
 
-    flow = evaluation.pointflow_error(predicted["pointflow"], batch["pointflow"])  # (B,)
+    frames = int(next(iter(batch.values())).shape[0])
+    out = {"frames": frames, "pointflow_mm": None}
+    if "pointflow" in predicted:
+        flow = evaluation.pointflow_error(predicted["pointflow"], batch["pointflow"])  # (B,)
+        out["pointflow_mm"] = float(1e3 * np.median(flow))
+    if "keyposes" not in predicted:
+        return {**out, **{arm: None for arm in ARMS}}
     # (B, 2, K) per arm and keyframe
     pos, rot = evaluation.keypose_arm_errors(predicted["keyposes"], batch["keyposes"])
-    out = {"frames": int(flow.shape[0]), "pointflow_mm": float(1e3 * np.median(flow))}
     for a, arm in enumerate(ARMS):
         out[arm] = {
             "next_keypose_mm": float(1e3 * np.median(pos[:, a, 0])),
@@ -81,23 +90,29 @@ def open_loop_errors(workdir: str, *, frames: int = 64, seed: int = 0, batch_siz
             key = jax.random.PRNGKey(seed + start)
             preds.append(jax.device_get(sample(params, obs, key)))
             batches.append(batch)
-        joined = {k: np.concatenate([p[k] for p in preds]) for k in ("keyposes", "pointflow")}
-        labels = {k: np.concatenate([b[k] for b in batches]) for k in ("keyposes", "pointflow")}
+        names = [k for k in INTERFACES if k in preds[0]]  # the variant's interfaces
+        joined = {k: np.concatenate([p[k] for p in preds]) for k in names}
+        labels = {k: np.concatenate([b[k] for b in batches]) for k in INTERFACES}
         out[split] = split_errors(joined, labels)
     return out
 
 
 def format_table(result: dict) -> str:
+    """Markdown, one row per split and arm; "n/a" for an interface the variant lacks."""
+
+    def num(value):
+        return "n/a" if value is None else f"{value:.0f}"
+
     lines = ["| split | frames | pointflow (mm) | arm | next keypose (mm / deg) | "
              "all keyposes (mm / deg) |", "|---|---|---|---|---|---|"]  # fmt: skip
     for split in ("train", "val"):
         s = result[split]
         for arm in ARMS:
-            a = s[arm]
+            a = s[arm] or {}
             lines.append(
-                f"| {split} | {s['frames']} | {s['pointflow_mm']:.0f} | {arm} | "
-                f"{a['next_keypose_mm']:.0f} / {a['next_keypose_deg']:.0f} | "
-                f"{a['all_keyposes_mm']:.0f} / {a['all_keyposes_deg']:.0f} |"
+                f"| {split} | {s['frames']} | {num(s['pointflow_mm'])} | {arm} | "
+                f"{num(a.get('next_keypose_mm'))} / {num(a.get('next_keypose_deg'))} | "
+                f"{num(a.get('all_keyposes_mm'))} / {num(a.get('all_keyposes_deg'))} |"
             )
     return "\n".join(lines)
 

@@ -31,6 +31,23 @@ def test_errors_are_per_arm_at_the_next_and_over_all_keyframes():
     assert out["left"]["next_keypose_deg"] == pytest.approx(0.0, abs=1e-3)
 
 
+def test_a_variant_without_an_interface_scores_the_one_it_has():
+    rng = np.random.default_rng(1)
+    keyposes = rng.normal(size=(4, 2, 3, 8))
+    keyposes[..., 3:7] = [0.0, 0.0, 0.0, 1.0]
+    labels = {"keyposes": keyposes, "pointflow": rng.normal(size=(4, 3, 5, 3))}
+    shifted = keyposes.copy()
+    shifted[:, :, 0, 2] += 0.005
+    keyframe_only = open_loop.split_errors({"keyposes": shifted}, labels)  # no pointflow
+    assert keyframe_only["pointflow_mm"] is None and keyframe_only["frames"] == 4
+    assert keyframe_only["left"]["next_keypose_mm"] == pytest.approx(5.0)
+    flow_only = open_loop.split_errors({"pointflow": labels["pointflow"]}, labels)
+    assert flow_only["pointflow_mm"] == 0.0 and flow_only["left"] is None
+    table = open_loop.format_table({"train": keyframe_only, "val": flow_only})
+    assert "| train | 4 | n/a | left | 5 / 0 |" in table
+    assert "| val | 4 | 0 | right | n/a / n/a | n/a / n/a |" in table
+
+
 def test_frames_are_distinct_sorted_and_seeded():
     pool = np.arange(100, 200)
     a = open_loop.pick_frames(pool, 10, seed=3)
