@@ -6,7 +6,10 @@ episodes against validation episodes.
 Samples the run's policy (its own sampler, the best checkpoint's EMA weights) on frames
 of the training and of the validation episodes of the run's store and prints, per split,
 the median pointflow error and, per arm, the median keypose position and rotation error
-at the next keyframe and over all K predicted keyframes. A policy that is precise on its
+at the next keyframe and over all K predicted keyframes, and the next keypose's signed
+height error (predicted minus label; over all frames and over the frames whose next keypose
+lies more than 2 cm above the current hand, where a policy that lifts too little shows a
+negative bias). A policy that is precise on its
 training episodes but not on held-out ones overfits its demonstrations; one that is
 imprecise on both lacks capacity or input resolution. No simulator is involved: this is
 the error before any closed-loop drift.
@@ -35,6 +38,7 @@ def pick_frames(frames: np.ndarray, num: int, seed: int) -> np.ndarray:
 
 
 INTERFACES = ("keyposes", "pointflow")
+RISE_M = 0.02  # a next keypose this far above the current hand counts as rising
 
 
 def split_errors(predicted: dict, batch: dict) -> dict:
@@ -51,12 +55,22 @@ def split_errors(predicted: dict, batch: dict) -> dict:
         return {**out, **{arm: None for arm in ARMS}}
     # (B, 2, K) per arm and keyframe
     pos, rot = evaluation.keypose_arm_errors(predicted["keyposes"], batch["keyposes"])
+    # signed height error of the next keypose, (B, 2); "rising": frames whose label lies
+    # more than RISE_M above the current hand (a lift), where a low bias undoes the lift
+    dz = np.asarray(predicted["keyposes"])[:, :, 0, 2] - np.asarray(batch["keyposes"])[:, :, 0, 2]
+    rising = np.asarray(batch["keyposes"])[:, :, 0, 2] - np.asarray(batch["proprio"])[:, :, 2]
+    rising = rising > RISE_M
     for a, arm in enumerate(ARMS):
         out[arm] = {
             "next_keypose_mm": float(1e3 * np.median(pos[:, a, 0])),
             "next_keypose_deg": float(np.degrees(np.median(rot[:, a, 0]))),
             "all_keyposes_mm": float(1e3 * np.median(pos[:, a])),
             "all_keyposes_deg": float(np.degrees(np.median(rot[:, a]))),
+            "next_keypose_dz_mm": float(1e3 * np.median(dz[:, a])),
+            "rising_frames": int(rising[:, a].sum()),
+            "rising_next_keypose_dz_mm": (
+                float(1e3 * np.median(dz[rising[:, a], a])) if rising[:, a].any() else None
+            ),  # fmt: skip
         }
     return out
 
@@ -92,7 +106,7 @@ def open_loop_errors(workdir: str, *, frames: int = 64, seed: int = 0, batch_siz
             batches.append(batch)
         names = [k for k in INTERFACES if k in preds[0]]  # the variant's interfaces
         joined = {k: np.concatenate([p[k] for p in preds]) for k in names}
-        labels = {k: np.concatenate([b[k] for b in batches]) for k in INTERFACES}
+        labels = {k: np.concatenate([b[k] for b in batches]) for k in (*INTERFACES, "proprio")}
         out[split] = split_errors(joined, labels)
     return out
 
@@ -104,7 +118,8 @@ def format_table(result: dict) -> str:
         return "n/a" if value is None else f"{value:.0f}"
 
     lines = ["| split | frames | pointflow (mm) | arm | next keypose (mm / deg) | "
-             "all keyposes (mm / deg) |", "|---|---|---|---|---|---|"]  # fmt: skip
+             "all keyposes (mm / deg) | next keypose height, signed (mm): all / rising |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
     for split in ("train", "val"):
         s = result[split]
         for arm in ARMS:
@@ -112,7 +127,9 @@ def format_table(result: dict) -> str:
             lines.append(
                 f"| {split} | {s['frames']} | {num(s['pointflow_mm'])} | {arm} | "
                 f"{num(a.get('next_keypose_mm'))} / {num(a.get('next_keypose_deg'))} | "
-                f"{num(a.get('all_keyposes_mm'))} / {num(a.get('all_keyposes_deg'))} |"
+                f"{num(a.get('all_keyposes_mm'))} / {num(a.get('all_keyposes_deg'))} | "
+                f"{num(a.get('next_keypose_dz_mm'))} / {num(a.get('rising_next_keypose_dz_mm'))}"
+                f" ({a.get('rising_frames', 0)} frames) |"
             )
     return "\n".join(lines)
 

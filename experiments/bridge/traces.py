@@ -4,7 +4,8 @@ Success and milestones say whether an episode got somewhere; a trace says how it
 An evaluation with ``trace=K`` (``python -m experiments.evaluate --trace K``) keeps, for its
 first K episodes, the simulator's record of every env step (the ground truth of
 ``envs_mjx.metrics.ground_truth_step``) plus the grasp welds (``state.info["grasp"]``, which
-hand holds which object), and reduces each to a few numbers (:func:`trace_summary`): how
+hand holds which object) and the policy's predicted keyposes and pointflow at each of its
+calls, and reduces each to a few numbers (:func:`trace_summary`): how
 far the tracked object was lifted and when, when both hands first held it, how long each
 held it and whether a gripper was commanded open while holding. :func:`write_traces` keeps
 the arrays (``.npz``), :func:`plot_traces` draws them. Logging is output only: the scores
@@ -20,6 +21,7 @@ import os
 import numpy as np
 
 from envs_mjx import metrics as env_metrics
+from experiments.bridge.adapter import interface_predictions
 from experiments.bridge.videos import recording_step_log
 
 __all__ = [
@@ -67,13 +69,18 @@ def episode_traces(result: dict, count: int) -> list[dict]:
     ``result``: ``rollout_episodes(..., step_log=step_log_for(record, True),
     carry_log=True)``. Each trace has the :data:`TRACE_FIELDS` the env logs, with axis T
     of the env steps (``proprio (T, 2, 8)``, ``action (T, 2, 8)``, ``object_pose (T, n,
-    7)``, ``grasp (T, 2, n)``), the policy calls' env steps ``call_steps (P,)``, and
-    ``success ()`` / ``steps_to_success ()`` of the episode.
+    7)``, ``grasp (T, 2, n)``), the policy calls' env steps ``call_steps (P,)``, what the
+    policy predicted at each call where it predicts it (``keyposes (P, 2, K, 8)``,
+    ``pointflow (P, K, Nq, 3)``), and ``success ()`` / ``steps_to_success ()``.
     """
     log = result["step_log"]
+    preds = interface_predictions(result["carry_log"]["carry"]) or {}
     traces = []
     for i in range(count):
         trace = {name: np.asarray(log[name][i]) for name in TRACE_FIELDS if name in log}
+        for name in ("keyposes", "pointflow"):
+            if preds.get(name) is not None:
+                trace[name] = np.asarray(preds[name][i])
         trace["call_steps"] = np.asarray(result["carry_log"]["step"][i])
         trace["success"] = np.asarray(result["success"][i], bool)
         trace["steps_to_success"] = np.asarray(result["steps_to_success"][i], np.int64)

@@ -17,17 +17,25 @@ def test_errors_are_per_arm_at_the_next_and_over_all_keyframes():
     keyposes = rng.normal(size=(6, 2, 3, 8))
     keyposes[..., 3:7] = [0.0, 0.0, 0.0, 1.0]
     flow = rng.normal(size=(6, 3, 5, 3))
-    labels = {"keyposes": keyposes, "pointflow": flow}
+    proprio = keyposes[:, :, 0].copy()
+    proprio[:4, 1, 2] -= 0.05  # the right hand's next keypose 5 cm above it in 4 frames
+    labels = {"keyposes": keyposes, "pointflow": flow, "proprio": proprio}
     shifted = keyposes.copy()
     shifted[:, 0, 0, 0] += 0.010  # the left hand's next keypose 10 mm off along x
     shifted[:, 1, :, 1] += 0.004  # the right hand's keyposes all 4 mm off along y
+    shifted[:4, 1, 0, 2] -= 0.003  # and its next keypose 3 mm low where it rises
     out = open_loop.split_errors({"keyposes": shifted, "pointflow": flow + [0, 0, 0.002]},
                                  labels)  # fmt: skip
     assert out["frames"] == 6 and out["pointflow_mm"] == pytest.approx(2.0)
     assert out["left"]["next_keypose_mm"] == pytest.approx(10.0)
     assert out["left"]["all_keyposes_mm"] == pytest.approx(0.0)  # median of 10, 0, 0
-    assert out["right"]["next_keypose_mm"] == pytest.approx(4.0)
+    assert out["right"]["next_keypose_mm"] == pytest.approx(5.0)  # 4 frames of (4, 3) mm
     assert out["right"]["all_keyposes_mm"] == pytest.approx(4.0)
+    assert out["left"]["next_keypose_dz_mm"] == pytest.approx(0.0)
+    assert out["left"]["rising_frames"] == 0 and out["left"]["rising_next_keypose_dz_mm"] is None
+    assert out["right"]["rising_frames"] == 4
+    assert out["right"]["rising_next_keypose_dz_mm"] == pytest.approx(-3.0)
+    assert out["right"]["next_keypose_dz_mm"] == pytest.approx(-3.0)  # median of 4 x -3, 2 x 0
     assert out["left"]["next_keypose_deg"] == pytest.approx(0.0, abs=1e-3)
 
 
@@ -35,7 +43,8 @@ def test_a_variant_without_an_interface_scores_the_one_it_has():
     rng = np.random.default_rng(1)
     keyposes = rng.normal(size=(4, 2, 3, 8))
     keyposes[..., 3:7] = [0.0, 0.0, 0.0, 1.0]
-    labels = {"keyposes": keyposes, "pointflow": rng.normal(size=(4, 3, 5, 3))}
+    labels = {"keyposes": keyposes, "pointflow": rng.normal(size=(4, 3, 5, 3)),
+              "proprio": keyposes[:, :, 0] - [0, 0, 0.1, 0, 0, 0, 0, 0]}  # fmt: skip
     shifted = keyposes.copy()
     shifted[:, :, 0, 2] += 0.005
     keyframe_only = open_loop.split_errors({"keyposes": shifted}, labels)  # no pointflow
@@ -45,7 +54,8 @@ def test_a_variant_without_an_interface_scores_the_one_it_has():
     assert flow_only["pointflow_mm"] == 0.0 and flow_only["left"] is None
     table = open_loop.format_table({"train": keyframe_only, "val": flow_only})
     assert "| train | 4 | n/a | left | 5 / 0 |" in table
-    assert "| val | 4 | 0 | right | n/a / n/a | n/a / n/a |" in table
+    assert "| 5 / 5 (4 frames) |" in table  # all 4 next keyposes 10 cm above the hand
+    assert "| val | 4 | 0 | right | n/a / n/a | n/a / n/a | n/a / n/a (0 frames) |" in table
 
 
 def test_frames_are_distinct_sorted_and_seeded():

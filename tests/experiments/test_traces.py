@@ -113,3 +113,30 @@ def test_cli_writes_the_traces_it_summarises(monkeypatch, tmp_path, capsys):
     assert (tmp_path / "eval" / "lift_ball-trace.png").stat().st_size > 1000
     assert evaluate.main(flags[:-1] + ["-1"]) == 2
     assert "--trace must be >= 0" in capsys.readouterr().err
+
+
+def test_traces_keep_each_calls_predictions():
+    """A policy that "predicts" the hands' current poses as keyposes: the trace's keyposes
+    at each call are the logged hand poses at that call's step."""
+    import jax.numpy as jnp
+
+    from envs_mjx.rollout import Policy
+
+    env = make_toy_env(num_points=8, max_episode_steps=STEPS)
+    expert = expert_policy(env)
+
+    def init(params, state, key):
+        return {"plan": expert.init(params, state, key), "query_points": jnp.zeros((4, 3)),
+                "keyposes": jnp.zeros((2, 1, 8))}  # fmt: skip
+
+    def act(params, state, carry, key):
+        actions, plan = expert.act(params, state, carry["plan"], key)
+        return actions, {**carry, "plan": plan, "keyposes": state.obs["proprio"][:, None]}
+
+    out = bridge.evaluate_policy(env, Policy(init=init, act=act), None, num_episodes=2,
+                                 max_steps=STEPS, replan_every=5, seed=4, trace=2)  # fmt: skip
+    for trace in out["traces"]:
+        assert "pointflow" not in trace  # not predicted: not traced
+        steps = trace["call_steps"]
+        assert trace["keyposes"].shape == (len(steps), 2, 1, 8)
+        np.testing.assert_allclose(trace["keyposes"][:, :, 0], trace["proprio"][steps])
