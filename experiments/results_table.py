@@ -155,7 +155,8 @@ def preset_section(preset: str, cells: dict) -> str:
     lines.append("| " + " | ".join(mean_row) + " |")
     lines += ["", "| task | variant | seeds | episodes | steps to success | pointflow error "
               "(mm, median) | keypose error (mm / deg, median) | milestones (% of episodes) | "
-              "time per cell | machine |", "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+              "time per cell (with the store where it made it) | machine |",
+              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for task in tasks:
         for v in variants:
             recs = [r for r in cells.get((task, v), []) if r.get("status") == "done"]
