@@ -57,9 +57,9 @@ def split_errors(predicted: dict, batch: dict) -> dict:
     pos, rot = evaluation.keypose_arm_errors(predicted["keyposes"], batch["keyposes"])
     # signed height error of the next keypose, (B, 2); "rising": frames whose label lies
     # more than RISE_M above the current hand (a lift), where a low bias undoes the lift
-    dz = np.asarray(predicted["keyposes"])[:, :, 0, 2] - np.asarray(batch["keyposes"])[:, :, 0, 2]
-    rising = np.asarray(batch["keyposes"])[:, :, 0, 2] - np.asarray(batch["proprio"])[:, :, 2]
-    rising = rising > RISE_M
+    label_z = np.asarray(batch["keyposes"])[:, :, 0, 2]
+    dz = np.asarray(predicted["keyposes"])[:, :, 0, 2] - label_z
+    rising = label_z - np.asarray(batch["proprio"])[:, :, 2] > RISE_M
     for a, arm in enumerate(ARMS):
         out[arm] = {
             "next_keypose_mm": float(1e3 * np.median(pos[:, a, 0])),

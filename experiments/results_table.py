@@ -338,16 +338,16 @@ def ablation_findings(cells: dict) -> str:
     text = (f"Means over the {len(tasks)} task(s) all {len(variants)} variants ran: "
             f"{order(ours, 100)}; the paper's there (best checkpoint): {order(paper, 1)}"
             f" ({'the same order' if same else 'another order'}).")  # fmt: skip
-    above, below = [], []
-    for task in tasks:
-        ppi = summaries.get((task, "ppi"))
-        for v in variants[1:]:
-            s = summaries[(task, v)]
-            if s["ci95"][0] > ppi["ci95"][1]:
-                above.append(f"{task} `{v}` {_pct(s['mean'])} against {_pct(ppi['mean'])}")
-            elif s["ci95"][1] < ppi["ci95"][0]:
-                below.append(task)
     if "ppi" in variants:
+        above, below = [], []
+        for task in tasks:
+            ppi = summaries[(task, "ppi")]
+            for v in variants[1:]:
+                s = summaries[(task, v)]
+                if s["ci95"][0] > ppi["ci95"][1]:
+                    above.append(f"{task} `{v}` {_pct(s['mean'])} against {_pct(ppi['mean'])}")
+                elif s["ci95"][1] < ppi["ci95"][0]:
+                    below.append(task)
         pairs = len(tasks) * (len(variants) - 1)
         text += (f" Of the {pairs} (task, ablation) pairs, {len(below)} lie below full "
                  f"PPI's 95 % interval and {len(above)} above it"

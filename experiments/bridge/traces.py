@@ -28,6 +28,7 @@ __all__ = [
     "TRACE_FIELDS",
     "episode_traces",
     "format_trace_summaries",
+    "object_lift",
     "plot_traces",
     "step_log_for",
     "trace_summary",
@@ -94,6 +95,12 @@ def _first(mask: np.ndarray) -> int:
     return int(hits[0]) if hits.size else -1
 
 
+def object_lift(trace: dict, tracked_object: int) -> np.ndarray:
+    """(T,) float64 height (m) of the tracked object above its height at step 0."""
+    height = np.asarray(trace["object_pose"])[:, tracked_object, 2].astype(np.float64)
+    return height - height[0]
+
+
 def trace_summary(trace: dict, tracked_object: int) -> dict:
     """A few numbers that tell an episode's failure apart (pure numpy).
 
@@ -111,8 +118,7 @@ def trace_summary(trace: dict, tracked_object: int) -> dict:
       never), and ``open_while_held`` [left, right] the steps a hand held the object while
       its gripper was commanded open (openness >= 0.5).
     """
-    height = np.asarray(trace["object_pose"])[:, tracked_object, 2].astype(np.float64)
-    lift = height - height[0]
+    lift = object_lift(trace, tracked_object)
     out = {
         "success": bool(trace["success"]),
         "steps_to_success": int(trace["steps_to_success"]),
@@ -189,9 +195,9 @@ def plot_traces(path: str, traces: list[dict], tracked_object: int, title: str =
     for i, trace in enumerate(traces):
         top, bottom = axes[2 * (i // cols), i % cols], axes[2 * (i // cols) + 1, i % cols]
         top.set_visible(True), bottom.set_visible(True)
-        height = np.asarray(trace["object_pose"])[:, tracked_object, 2]
-        steps = np.arange(height.shape[0])
-        top.plot(steps, height - height[0], color="k", lw=1.2)
+        lift = object_lift(trace, tracked_object)
+        steps = np.arange(lift.shape[0])
+        top.plot(steps, lift, color="k", lw=1.2)
         top.set_title(f"episode {i}: {'success' if trace['success'] else 'failure'}",
                       fontsize=9)  # fmt: skip
         for step in np.asarray(trace["call_steps"]).ravel():

@@ -195,3 +195,7 @@ def test_ablation_findings_give_the_order_and_the_cells_outside_ppis_interval():
     assert "Of the 4 (task, ablation) pairs, 1 lie below full PPI's 95 % interval and 1 " in text
     assert "(push_box `continuous` 70.0 against 20.0)" in text
     assert results_table.ablation_findings(results_table.group(recs[:2])["cpu"]) == ""
+    # ablations without a ppi cell: the order only, no comparison with full PPI
+    text = results_table.ablation_findings(results_table.group(recs[2:6])["cpu"])
+    assert text.startswith("Means over the 2 task(s) all 2 variants ran: `continuous` 45.0 > ")
+    assert "pairs" not in text
