@@ -127,6 +127,19 @@ def normalize_features(n: Normalizer, f: jnp.ndarray) -> jnp.ndarray:
     return (f - center) / half
 
 
+def relative_brightness(colors: jnp.ndarray, reference: float = 0.5) -> jnp.ndarray:
+    """(..., N, 3) colours in [0, 1] -> the same over their cloud's mean brightness, times
+    ``reference``.
+
+    A light that scales every colour of a cloud by one factor (a darker room, a flicker)
+    leaves the result unchanged, while the colours' ratios, which tell one object from
+    another, stay. The mean runs over the cloud's N points and 3 channels; a black cloud
+    (mean below 1e-3) is divided by 1e-3.
+    """
+    mean = jnp.mean(colors, axis=(-2, -1), keepdims=True)
+    return colors * (reference / jnp.maximum(mean, 1e-3))
+
+
 def normalize_pose(n: Normalizer, pose: jnp.ndarray) -> jnp.ndarray:
     """pose: (..., 8) [xyz, qxyzw, open] world -> same with xyz normalised."""
     return jnp.concatenate([normalize_positions(n, pose[..., :3]), pose[..., 3:]], axis=-1)

@@ -79,7 +79,7 @@ COMPACT_FORM = dict(
 )
 
 
-POINT_FEATURES = ("colors", "none")
+POINT_FEATURES = ("colors", "relative_colors", "none")
 
 
 def _base() -> ml_collections.ConfigDict:
@@ -92,7 +92,9 @@ def _base() -> ml_collections.ConfigDict:
     c.num_points = 6144
     c.feature_dim = 384
     # What the per-point features carry into the model: "colors" (the cloud's colours;
-    # authors) | "none" (zeros: the policy sees geometry only, so lighting and object
+    # authors) | "relative_colors" (the colours over their cloud's mean brightness,
+    # normalize.relative_brightness: a light that scales every colour cannot change the
+    # input) | "none" (zeros: the policy sees geometry only, so lighting and object
     # colour cannot change its input).
     c.point_features = "colors"
     c.lang_dim = 1024

@@ -7,8 +7,8 @@ import numpy as np
 import optax
 import pytest
 
+from ppi_jax import normalize, presets
 from ppi_jax import policy as policy_lib
-from ppi_jax import presets
 from ppi_jax.model import PPIDenoiser
 
 
@@ -98,6 +98,43 @@ def test_geometry_only_features_make_the_outputs_colour_blind(full, denoise):
     a, b = (_denoise(pol_none, params, x, kp, ct, t) for x in (batch, recoloured))
     for name in a:
         np.testing.assert_allclose(a[name], b[name], atol=1e-6, err_msg=name)
+
+
+def test_relative_colours_make_the_outputs_blind_to_the_light_only(full, denoise):
+    cfg, pol, params, batch = full
+    kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(7))
+    t = jnp.array([3, 40])
+    colours = jax.random.uniform(jax.random.PRNGKey(8), batch["features"].shape)
+    lit, dark = ({**batch, "features": colours * f} for f in (1.0, 0.45))
+    # A darker light changes the outputs of the colour model (the test can fail) ...
+    a, b = denoise(params, lit, kp, ct, t), denoise(params, dark, kp, ct, t)
+    assert float(jnp.max(jnp.abs(a["action_eps_pos"] - b["action_eps_pos"]))) > 1e-3
+    # ... not those of point_features="relative_colors" (same parameter tree) ...
+    cfg_rel = cfg.copy_and_resolve_references()
+    cfg_rel.point_features = "relative_colors"
+    pol_rel = policy_lib.make_policy(cfg_rel, pol.normalizer)
+
+    def rel(x):
+        o = policy_lib._normalise_obs(pol_rel.normalizer, x, "relative_colors")
+        return pol_rel.module.apply(params, **o, t=t, noisy_keyposes=kp, noisy_actions=ct)
+
+    a, b = rel(lit), rel(dark)
+    for name in a:
+        np.testing.assert_allclose(a[name], b[name], atol=1e-5, err_msg=name)
+    # ... while another colour of some points still changes them.
+    recoloured = {**lit, "features": lit["features"].at[:, :8].set(jnp.array([0.55, 0.2, 0.8]))}
+    c = rel(recoloured)
+    assert float(jnp.max(jnp.abs(a["action_eps_pos"] - c["action_eps_pos"]))) > 1e-3
+
+
+def test_relative_brightness_divides_by_the_cloud_mean():
+    colours = jnp.array([[[0.2, 0.4, 0.6], [0.0, 0.0, 0.6]], [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    out = normalize.relative_brightness(colours)
+    # Cloud 0: mean 0.3, so each colour is scaled by 0.5 / 0.3; cloud 1 (black) stays 0.
+    np.testing.assert_allclose(out[0], colours[0] * (0.5 / 0.3), rtol=1e-6)
+    np.testing.assert_array_equal(out[1], 0.0)
+    np.testing.assert_allclose(normalize.relative_brightness(0.45 * colours[:1]), out[:1],
+                               rtol=1e-6)  # fmt: skip
 
 
 def _perturbed(params, seed=0):
