@@ -352,7 +352,28 @@ def ablation_findings(cells: dict) -> str:
         text += (f" Of the {pairs} (task, ablation) pairs, {len(below)} lie below full "
                  f"PPI's 95 % interval and {len(above)} above it"
                  + (f" ({'; '.join(above)})" if above else "") + ".")  # fmt: skip
+        text += "".join(seed_finding(summaries, v) for v in variants[1:])
     return text
+
+
+def seed_finding(summaries: dict, variant: str) -> str:
+    """One sentence on the tasks where full PPI and ``variant`` both have >= 2 training
+    seeds: on how many PPI's seed mean is higher, the mean and range of its lead, and the
+    widest seed spread (max - min) of the two there ("" where no task has both)."""
+    tasks = [t for t, _ in paper_results.TASKS
+             if all(summaries.get((t, v), {}).get("seeds", 0) >= 2 for v in ("ppi", variant))]
+    if not tasks:
+        return ""
+    leads = [summaries[(t, "ppi")]["mean"] - summaries[(t, variant)]["mean"] for t in tasks]
+    spreads = {(t, v): summaries[(t, v)]["spread"][1] - summaries[(t, v)]["spread"][0]
+               for t in tasks for v in ("ppi", variant)}  # fmt: skip
+    widest = max(spreads, key=spreads.get)
+    higher = sum(lead > 0 for lead in leads)
+    return (f" On the {len(tasks)} task(s) where full PPI and `{variant}` both have 2 or "
+            f"more training seeds, PPI's seed mean is the higher on {higher}, by "
+            f"{100 * sum(leads) / len(leads):+.1f} points on average (from "
+            f"{100 * min(leads):+.1f} to {100 * max(leads):+.1f}); the seed spreads (max - "
+            f"min) reach {100 * spreads[widest]:.1f} points ({widest[0]} `{widest[1]}`).")
 
 
 def bar_and_whiskers(summary: dict) -> tuple[float, float, float]:

@@ -199,3 +199,25 @@ def test_ablation_findings_give_the_order_and_the_cells_outside_ppis_interval():
     text = results_table.ablation_findings(results_table.group(recs[2:6])["cpu"])
     assert text.startswith("Means over the 2 task(s) all 2 variants ran: `continuous` 45.0 > ")
     assert "pairs" not in text
+
+
+def test_seed_finding_compares_seed_means_where_both_have_several_seeds():
+    recs = [_record("lift_ball", seed=0, rate=0.70), _record("lift_ball", seed=1, rate=0.50),
+            _record("lift_ball", "continuous", seed=0, rate=0.40),
+            _record("lift_ball", "continuous", seed=1, rate=0.44),
+            _record("push_box", seed=0, rate=0.30), _record("push_box", seed=1, rate=0.30),
+            _record("push_box", "continuous", seed=0, rate=0.40),
+            _record("push_box", "continuous", seed=1, rate=0.50),
+            # one seed only on pick_laptop: left out of the comparison
+            _record("pick_laptop", rate=0.9),
+            _record("pick_laptop", "continuous", rate=0.1)]  # fmt: skip
+    summaries = {k: results_table.summarize_seeds(v)
+                 for k, v in results_table.group(recs)["cpu"].items()}  # fmt: skip
+    text = results_table.seed_finding(summaries, "continuous")
+    # leads: ball 0.60 - 0.42 = +18.0, box 0.30 - 0.45 = -15.0; widest spread ball ppi 20
+    assert text == (" On the 2 task(s) where full PPI and `continuous` both have 2 or more "
+                    "training seeds, PPI's seed mean is the higher on 1, by +1.5 points on "
+                    "average (from -15.0 to +18.0); the seed spreads (max - min) reach 20.0 "
+                    "points (lift_ball `ppi`).")  # fmt: skip
+    assert results_table.seed_finding(summaries, "keyframe") == ""
+    assert text in results_table.ablation_findings(results_table.group(recs)["cpu"])
