@@ -319,6 +319,11 @@ def validate(cfg) -> None:
         raise ValueError(
             f"model.point_features={cfg.point_features!r}; valid: {', '.join(POINT_FEATURES)}"
         )
+    if cfg.get("point_features", "colors") == "relative_colors" and int(cfg.feature_dim) != 3:
+        raise ValueError(
+            f"model.point_features='relative_colors' divides RGB colours by their brightness: "
+            f"it needs model.feature_dim=3, got {cfg.feature_dim}"
+        )
     if cfg.get("attention_implementation", "") not in ("", "xla", "cudnn"):
         raise ValueError(
             f"model.attention_implementation={cfg.attention_implementation!r}; "

@@ -321,6 +321,12 @@ def test_bad_configs_raise():
         with pytest.raises(ValueError, match=match):
             presets.validate(c)
     c = presets.model_config("cpu")
+    c.point_features, c.feature_dim = "relative_colors", 384  # brightness of RGB only
+    with pytest.raises(ValueError, match="needs model.feature_dim=3"):
+        presets.validate(c)
+    c.feature_dim = 3
+    presets.validate(c)
+    c = presets.model_config("cpu")
     c.diffusion.sample_unroll = True  # a bool is not an unroll count
     with pytest.raises(ValueError, match="sample_unroll"):
         presets.validate(c)
