@@ -222,9 +222,7 @@ def attention_maps(
       (B, L, heads, S, S)``, every head's weights over the stage's sequence.
     """
     policy_lib.check_batch(policy.config, obs, with_targets=False)
-    o = policy_lib._normalise_obs(
-        policy.normalizer, obs, policy.config.get("point_features", "colors")
-    )
+    o = policy_lib._normalise_obs(policy.config, policy.normalizer, obs)
     ctx = policy.module.apply(params, **o, method=PPIDenoiser.encode)
     result = maps_from_context(
         policy, params, ctx, key, step=step, clean=clean, stage_weights=stage_weights

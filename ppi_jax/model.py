@@ -405,7 +405,7 @@ class PPIDenoiser(nn.Module):
         chex.assert_shape(lang, (b, cfg.lang_dim))
         chex.assert_shape(proprio, (b, 2, 8))
         chex.assert_shape(query_points, (b, cfg.num_query, 3))
-        if cfg.get("point_features", "colors") == "none":
+        if presets.point_features(cfg) == "none":
             features = jnp.zeros_like(features)  # geometry only (presets: point_features)
         axis_scale = cfg.get("sa_axis_scale")
         if axis_scale:

@@ -108,10 +108,10 @@ def module_config(cfg, normalizer: normalize.Normalizer):
     return mc
 
 
-def _normalise_obs(nrm, obs, point_features: str = "colors"):
-    """The model's inputs from policy inputs (``point_features``: ``presets.POINT_FEATURES``)."""
+def _normalise_obs(cfg, nrm, obs):
+    """The model's inputs from policy inputs, the features as ``cfg.point_features`` says."""
     features = obs["features"]
-    if point_features == "relative_colors":
+    if presets.point_features(cfg) == "relative_colors":
         features = normalize.relative_brightness(features)
     return dict(
         points=normalize.normalize_positions(nrm, obs["points"]),
@@ -207,11 +207,10 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
         dcfg.rot_schedule, dcfg.num_train_steps, dcfg.beta_start, dcfg.beta_end
     )
     nrm = normalizer
-    features_kind = cfg.get("point_features", "colors")
 
     def init(key, example_batch):
         b = check_batch(cfg, example_batch, with_targets=False)
-        o = _normalise_obs(nrm, example_batch, features_kind)
+        o = _normalise_obs(cfg, nrm, example_batch)
         kp = jnp.zeros((b, 2, cfg.num_keyposes, 7))
         ct = jnp.zeros((b, 2, cfg.horizon, 7))
         t = jnp.zeros((b,), jnp.int32)
@@ -236,7 +235,7 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
     def loss(params, batch, key):
         """Diffusion + regression loss. Returns (loss, metrics)."""
         b = check_batch(cfg, batch, with_targets=True)
-        o = _normalise_obs(nrm, batch, features_kind)
+        o = _normalise_obs(cfg, nrm, batch)
         key_t, key_kp, key_ct = jax.random.split(key, 3)
         t = jax.random.randint(key_t, (b,), 0, dcfg.num_train_steps)
         kp_noisy, kp_eps_pos, kp_eps_rot, kp_open = _noisy(batch["keyposes"], key_kp, t)
@@ -268,7 +267,7 @@ def make_policy(cfg, normalizer: normalize.Normalizer) -> Policy:
         inputs_finite = check_finite_inputs(obs)
         sampler = sampler or dcfg.sampler
         steps = steps or dcfg.num_inference_steps
-        o = _normalise_obs(nrm, obs, features_kind)
+        o = _normalise_obs(cfg, nrm, obs)
         ctx = module.apply(params, **o, method=PPIDenoiser.encode)
         k, h = cfg.num_keyposes, cfg.horizon
         shapes, scheds = [], []

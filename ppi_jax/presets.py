@@ -82,6 +82,11 @@ COMPACT_FORM = dict(
 POINT_FEATURES = ("colors", "relative_colors", "none")
 
 
+def point_features(cfg) -> str:
+    """A model config's ``point_features`` ("colors" where an older config lacks the key)."""
+    return cfg.get("point_features", "colors")
+
+
 def _base() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.preset = "paper"
@@ -315,11 +320,11 @@ def validate(cfg) -> None:
     for name in ("num_query", "num_keyposes", "horizon", "num_points", "feature_dim", "lang_dim"):
         if int(cfg[name]) < 1:
             raise ValueError(f"model.{name}={cfg[name]} must be >= 1")
-    if cfg.get("point_features", "colors") not in POINT_FEATURES:
+    if point_features(cfg) not in POINT_FEATURES:
         raise ValueError(
             f"model.point_features={cfg.point_features!r}; valid: {', '.join(POINT_FEATURES)}"
         )
-    if cfg.get("point_features", "colors") == "relative_colors" and int(cfg.feature_dim) != 3:
+    if point_features(cfg) == "relative_colors" and int(cfg.feature_dim) != 3:
         raise ValueError(
             f"model.point_features='relative_colors' divides RGB colours by their brightness: "
             f"it needs model.feature_dim=3, got {cfg.feature_dim}"

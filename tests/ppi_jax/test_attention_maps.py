@@ -151,7 +151,7 @@ def model():
     obs = {k: batch[k] for k in policy_lib.OBS_KEYS}
     params = _random_like(jax.eval_shape(pol.init, jax.random.PRNGKey(0), obs), 2)
     encode = lambda p, o: pol.module.apply(
-        p, **policy_lib._normalise_obs(nrm, o), method=PPIDenoiser.encode
+        p, **policy_lib._normalise_obs(cfg, nrm, o), method=PPIDenoiser.encode
     )
     ctx = jax.jit(encode)(params, obs)
     clean = {"keyposes": batch["keyposes"], "actions": batch["actions"]}

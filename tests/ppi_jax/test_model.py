@@ -39,7 +39,7 @@ def full():
 
 
 def _denoise(pol, params, batch, kp, ct, t):
-    o = policy_lib._normalise_obs(pol.normalizer, batch)
+    o = policy_lib._normalise_obs(pol.config, pol.normalizer, batch)
     return pol.module.apply(params, **o, t=t, noisy_keyposes=kp, noisy_actions=ct)
 
 
@@ -113,11 +113,7 @@ def test_relative_colours_make_the_outputs_blind_to_the_light_only(full, denoise
     cfg_rel = cfg.copy_and_resolve_references()
     cfg_rel.point_features = "relative_colors"
     pol_rel = policy_lib.make_policy(cfg_rel, pol.normalizer)
-
-    def rel(x):
-        o = policy_lib._normalise_obs(pol_rel.normalizer, x, "relative_colors")
-        return pol_rel.module.apply(params, **o, t=t, noisy_keyposes=kp, noisy_actions=ct)
-
+    rel = jax.jit(lambda x: _denoise(pol_rel, params, x, kp, ct, t))
     a, b = rel(lit), rel(dark)
     for name in a:
         np.testing.assert_allclose(a[name], b[name], atol=1e-5, err_msg=name)

@@ -65,7 +65,7 @@ def test_open_heads_regress_and_sigmoid():
 def _encode(cfg, batch, params=None):
     pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
     params = params if params is not None else jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
-    o = policy_lib._normalise_obs(pol.normalizer, batch)
+    o = policy_lib._normalise_obs(cfg, pol.normalizer, batch)
     ctx = jax.jit(lambda p: pol.module.apply(p, **o, method=PPIDenoiser.encode))(params)
     return params, ctx
 
