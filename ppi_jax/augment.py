@@ -12,6 +12,11 @@ the colour features. The point features are raw RGB, so a darker scene scales ev
 feature (a 0.45x light takes the ball's red from 0.59 to 0.27,
 ``experiments.variant_points``) and a recoloured object moves its features to where no
 training point was; training on jittered colours makes neither new.
+
+``jitter_object_colors``: the same hue rotation and brightness on the tracked object's
+points only (the batch's ``object_mask``). Jittering every colour also hides what tells the
+hands and the table from the object; recolouring the object alone leaves those cues and
+teaches that the object is the object whatever its colour.
 """
 
 from __future__ import annotations
@@ -91,3 +96,47 @@ def jitter_colors(
     if point_std:
         colors = colors + point_std * jax.random.normal(noise_key, colors.shape, colors.dtype)
     return {**batch, "features": jnp.clip(colors, 0.0, 1.0)}
+
+
+def jitter_object_colors(
+    batch: dict, key: jax.Array, max_hue: float = 0.0, brightness: tuple[float, float] = (1.0, 1.0),
+) -> dict:  # fmt: skip
+    """``batch`` with its tracked object's point colours changed per sample.
+
+    Per sample: a hue rotation by U(-max_hue, max_hue) rad (:func:`hue_rotation`) and a
+    brightness factor U(*brightness) (which may exceed 1), applied to the points where
+    ``batch["object_mask"]`` is set, then clipped to [0, 1]; every other point keeps its
+    colour exactly. The defaults return ``batch`` itself.
+
+    Args:
+      batch: training batch with ``features`` (B, N, 3) colours in [0, 1] and
+        ``object_mask`` (B, N) bool (``data.make_batch``).
+      key: PRNG key.
+      max_hue: largest hue rotation (rad), >= 0.
+      brightness: (lo, hi) range of the factor, 0 < lo <= hi.
+    """
+    lo, hi = float(brightness[0]), float(brightness[1])
+    if not 0.0 < lo <= hi:
+        raise ValueError(f"object brightness range must satisfy 0 < lo <= hi, got {brightness}")
+    if max_hue < 0:
+        raise ValueError(f"object max_hue must be >= 0, got {max_hue}")
+    if lo == hi == 1.0 and max_hue == 0:
+        return batch
+    if "object_mask" not in batch:
+        raise ValueError(
+            "object colour jitter needs the batch's 'object_mask' (the tracked object's "
+            f"points, data.make_batch); the batch has {sorted(batch)}"
+        )
+    colors, mask = batch["features"], batch["object_mask"]
+    if colors.shape[-1] != 3 or mask.shape != colors.shape[:-1]:
+        raise ValueError(
+            f"object colour jitter needs (B, N, 3) colours and a (B, N) mask, got "
+            f"{colors.shape} and {mask.shape}"
+        )
+    b = colors.shape[0]
+    hue_key, light_key = jax.random.split(key)
+    angle = jax.random.uniform(hue_key, (b,), colors.dtype, -max_hue, max_hue)
+    factor = jax.random.uniform(light_key, (b, 1, 1), colors.dtype, lo, hi)
+    turned = jnp.einsum("bij,bnj->bni", hue_rotation(angle).astype(colors.dtype), colors)
+    turned = jnp.clip(turned * factor, 0.0, 1.0)
+    return {**batch, "features": jnp.where(mask[..., None], turned, colors)}

@@ -592,6 +592,9 @@ class Dataset(NamedTuple):
     crop: tuple | None  # ((3,), (3,)) policy-input crop box, or None
     attrs: dict
     identity: dict | None = None  # store_identity() of the store read
+    # (T, N) bool: the points of the store's tracked object (its segment id), which
+    # ``augment.jitter_object_colors`` may recolour; None: every point is the scene's.
+    object_points: np.ndarray | None = None
 
 
 def input_crop(data_cfg) -> tuple | None:
@@ -674,6 +677,9 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
         crop=input_crop(data_cfg),
         attrs=store["attrs"],
         identity=store_identity(store),
+        object_points=observation.query_candidates(
+            data["segment"], int(store["attrs"].get("tracked_object", 0)), xp=np
+        ),
     )
 
 
@@ -697,7 +703,10 @@ def make_batch(ds: Dataset, frames: np.ndarray, rng: np.random.Generator) -> dic
 
     Shapes as in ``policy.expected_shapes`` with B = len(frames). The inputs are
     ``observation.policy_inputs`` (in numpy) of the frames, with ``ds.num_points``
-    points drawn by ``subsample_indices`` from those inside the crop box.
+    points drawn by ``subsample_indices`` from those inside the crop box, and
+    ``object_mask (B, num_points)`` bool, which of them are the tracked object's (when
+    ``ds.object_points`` is set): a training-time input only (``augment``), never
+    the policy's.
     """
     frame_obs = {
         "points": ds.points[frames],
@@ -709,8 +718,12 @@ def make_batch(ds: Dataset, frames: np.ndarray, rng: np.random.Generator) -> dic
     idx = subsample_indices(rng, valid, ds.num_points)
     queries = ds.query_points[ds.episode[frames]]
     inputs = observation.policy_inputs(frame_obs, idx, queries, ds.lang_dim, xp=np)
+    extra = {}
+    if ds.object_points is not None:
+        extra["object_mask"] = np.take_along_axis(ds.object_points[frames], idx, axis=-1)
     return {
         **inputs,
+        **extra,
         "actions": ds.actions[frames],
         "keyposes": ds.keyposes[frames],
         "pointflow": ds.pointflow[frames],

@@ -113,6 +113,13 @@ def default_config() -> ml_collections.ConfigDict:
             color_brightness_min=1.0,
             color_max_hue=0.0,
             color_point_std=0.0,
+            # The same on the tracked object's points alone (ppi_jax.augment.
+            # jitter_object_colors): a hue rotation of up to object_max_hue rad and a
+            # brightness factor in [object_brightness_min, object_brightness_max] per
+            # sample; the defaults change nothing. Not in validation.
+            object_max_hue=0.0,
+            object_brightness_min=1.0,
+            object_brightness_max=1.0,
             progress=True,  # tqdm bar
             async_checkpoint=True,
         )
@@ -231,6 +238,14 @@ def validate_config(config, num_devices: int | None = None) -> None:
     _number(t.color_brightness_min, "train.color_brightness_min", lo=1e-3, hi=1.0)
     _number(t.color_max_hue, "train.color_max_hue", lo=0.0)
     _number(t.color_point_std, "train.color_point_std", lo=0.0)
+    _number(t.object_max_hue, "train.object_max_hue", lo=0.0)
+    _number(t.object_brightness_min, "train.object_brightness_min", lo=1e-3)
+    _number(t.object_brightness_max, "train.object_brightness_max", lo=1e-3)
+    if t.object_brightness_min > t.object_brightness_max:
+        raise errors.ConfigError(
+            f"config.train.object_brightness_min={t.object_brightness_min} must be <= "
+            f"object_brightness_max={t.object_brightness_max}"
+        )
     for name in ("progress", "async_checkpoint"):
         if not isinstance(t[name], bool):
             raise errors.ConfigError(f"config.train.{name} must be a bool, got {t[name]!r}")
@@ -287,14 +302,18 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
 
     ``loss_fn(params, batch, key) -> (loss, metrics)`` (``Policy.loss``). With
     ``t.proprio_noise > 0`` the batch's proprio positions are perturbed first
-    (``augment.perturb_proprio``), and with the ``t.color_*`` settings its colours
-    jittered (``augment.jitter_colors``).
+    (``augment.perturb_proprio``), with the ``t.color_*`` settings its colours
+    jittered (``augment.jitter_colors``), and with the ``t.object_*`` settings its
+    tracked object's colours (``augment.jitter_object_colors``). The batch's
+    ``object_mask`` never reaches ``loss_fn``.
     """
     schedule = learning_rate_schedule(t)
     power, max_decay = float(t.ema_power), float(t.ema_max)
     proprio_noise = float(t.proprio_noise)
     jitter = dict(brightness=(float(t.color_brightness_min), 1.0),
                   max_hue=float(t.color_max_hue), point_std=float(t.color_point_std))  # fmt: skip
+    object_jitter = dict(max_hue=float(t.object_max_hue), brightness=(
+        float(t.object_brightness_min), float(t.object_brightness_max)))  # fmt: skip
 
     def step(state: TrainState, batch: dict):
         key = jax.random.fold_in(train_key, state.step)
@@ -302,6 +321,10 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
         batch = augment.perturb_proprio(batch, aug_key, proprio_noise)
         # A key of its own, so that the proprio noise draws what it drew without jitter.
         batch = augment.jitter_colors(batch, jax.random.fold_in(aug_key, 1), **jitter)
+        batch = augment.jitter_object_colors(
+            batch, jax.random.fold_in(aug_key, 2), **object_jitter
+        )
+        batch = {k: v for k, v in batch.items() if k != "object_mask"}
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (_, metrics), grads = grad_fn(state.params, batch, key)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)

@@ -87,3 +87,85 @@ def test_trainer_defaults_jitter_nothing():
 
     t = train.default_config().train
     assert (t.color_brightness_min, t.color_max_hue, t.color_point_std) == (1.0, 0.0, 0.0)
+
+
+def _object_batch(b=6, n=64, seed=0):
+    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+    colors = jax.random.uniform(k1, (b, n, 3), minval=0.3, maxval=0.6)
+    return {"features": colors, "points": jnp.zeros((b, n, 3)),
+            "object_mask": jax.random.bernoulli(k2, 0.3, (b, n))}  # fmt: skip
+
+
+def test_object_jitter_recolours_the_object_alone_one_hue_per_sample():
+    batch = _object_batch()
+    out = augment.jitter_object_colors(batch, jax.random.PRNGKey(3), max_hue=np.pi)
+    f, f0, m = (np.asarray(out["features"]), np.asarray(batch["features"]),
+                np.asarray(batch["object_mask"]))  # fmt: skip
+    np.testing.assert_array_equal(f[~m], f0[~m])  # every other point exactly as it was
+    assert not np.allclose(f[m], f0[m])
+    # Colours near grey stay in range, so the hue turn keeps each object point's brightness
+    # and turns all of one sample's object points by the same rotation.
+    np.testing.assert_allclose(f[m].mean(-1), f0[m].mean(-1), atol=1e-5)
+    for i in range(f.shape[0]):
+        rot, *_ = np.linalg.lstsq(f0[i][m[i]], f[i][m[i]], rcond=None)
+        np.testing.assert_allclose(f0[i][m[i]] @ rot, f[i][m[i]], atol=1e-5)
+        np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-4)
+
+
+def test_object_brightness_is_one_factor_per_sample_and_may_brighten():
+    batch = _object_batch()
+    out = augment.jitter_object_colors(batch, jax.random.PRNGKey(4), brightness=(1.2, 1.6))
+    m = np.asarray(batch["object_mask"])
+    ratio = np.asarray(out["features"] / batch["features"])  # colours <= 0.6: no clipping
+    for i in range(ratio.shape[0]):
+        r = ratio[i][m[i]]
+        np.testing.assert_allclose(r, np.full_like(r, r[0, 0]), rtol=1e-5)
+        assert 1.2 <= r[0, 0] <= 1.6
+    np.testing.assert_array_equal(ratio[~m], 1.0)
+
+
+def test_object_jitter_defaults_and_errors():
+    batch = _object_batch()
+    assert augment.jitter_object_colors(batch, jax.random.PRNGKey(0)) is batch
+    no_mask = {k: v for k, v in batch.items() if k != "object_mask"}
+    with pytest.raises(ValueError, match="object_mask"):
+        augment.jitter_object_colors(no_mask, jax.random.PRNGKey(0), max_hue=1.0)
+    with pytest.raises(ValueError, match="brightness"):
+        augment.jitter_object_colors(batch, jax.random.PRNGKey(0), brightness=(1.5, 1.2))
+
+
+def test_trainer_refuses_an_empty_object_brightness_range():
+    from ppi_jax import errors, train
+
+    config = train.default_config()
+    config.data.path = "demos.zarr"
+    config.train.object_brightness_min, config.train.object_brightness_max = 1.5, 1.2
+    with pytest.raises(errors.ConfigError, match="object_brightness_min"):
+        train.validate_config(config)
+
+
+def test_train_step_jitters_the_object_and_keeps_the_mask_from_the_loss():
+    import optax
+
+    from ppi_jax import train
+
+    seen = {}
+
+    def loss_fn(params, batch, key):
+        seen["keys"] = sorted(batch)
+        seen["features"] = batch["features"]
+        return jnp.sum(params["w"] ** 2), {}
+
+    t = train.default_config().train
+    t.object_max_hue, t.object_brightness_min, t.object_brightness_max = 3.0, 0.7, 1.4
+    tx = optax.sgd(0.1)
+    params = {"w": jnp.ones(2)}
+    state = train.TrainState(step=jnp.int32(0), params=params, ema_params=params,
+                             opt_state=tx.init(params))  # fmt: skip
+    batch = _object_batch()
+    train.make_train_step(loss_fn, tx, t, jax.random.PRNGKey(0))(state, batch)
+    assert "object_mask" not in seen["keys"]
+    m = np.asarray(batch["object_mask"])
+    f, f0 = np.asarray(seen["features"]), np.asarray(batch["features"])
+    np.testing.assert_array_equal(f[~m], f0[~m])
+    assert not np.allclose(f[m], f0[m])

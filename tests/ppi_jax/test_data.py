@@ -441,3 +441,13 @@ def test_input_crop_selects_the_points_of_a_sample(store_path):
     with pytest.raises(ValueError, match="lo < hi"):
         data.input_crop(data_config(crop_lo=(0.0, 0.0, 2.0), crop_hi=(1.0, 1.0, 1.0)))
     assert data.input_crop(data_config()) is None
+
+
+def test_object_mask_marks_exactly_the_tracked_objects_points(dataset):
+    # The synthetic store paints the ball (the tracked object) red and everything else grey,
+    # so the mask must be the red points of every sample and nothing else.
+    batch = data.train_batch(dataset, 0, 8, 0)
+    red = np.all(np.abs(batch["features"] - np.array([220, 40, 30]) / 255) < 1e-6, axis=-1)
+    assert batch["object_mask"].dtype == bool and batch["object_mask"].shape == red.shape
+    np.testing.assert_array_equal(batch["object_mask"], red)
+    assert 0 < red.sum() < red.size
