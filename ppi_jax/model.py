@@ -389,8 +389,8 @@ class PPIDenoiser(nn.Module):
 
         Args:
           points: (B, N, 3) normalised cloud xyz.
-          features: (B, N, F) normalised per-point features (zeroed for
-            ``point_features="none"``).
+          features: (B, N, F) normalised per-point features (as
+            ``policy._normalise_obs`` makes them from ``point_features``).
           lang: (B, Dl) sentence embedding.
           proprio: (B, 2, 8) current hand poses, normalised xyz.
           query_points: (B, Nq, 3) normalised query points (unused by variants
@@ -405,8 +405,6 @@ class PPIDenoiser(nn.Module):
         chex.assert_shape(lang, (b, cfg.lang_dim))
         chex.assert_shape(proprio, (b, 2, 8))
         chex.assert_shape(query_points, (b, cfg.num_query, 3))
-        if presets.point_features(cfg) == "none":
-            features = jnp.zeros_like(features)  # geometry only (presets: point_features)
         axis_scale = cfg.get("sa_axis_scale")
         if axis_scale:
             # PointNet++ in the per-axis frame its radii are given in (presets: sa_frame);

@@ -110,12 +110,16 @@ def module_config(cfg, normalizer: normalize.Normalizer):
 
 def _normalise_obs(cfg, nrm, obs):
     """The model's inputs from policy inputs, the features as ``cfg.point_features`` says."""
+    choice = presets.point_features(cfg)
     features = obs["features"]
-    if presets.point_features(cfg) == "relative_colors":
+    if choice == "relative_colors":
         features = normalize.relative_brightness(features)
+    features = normalize.normalize_features(nrm, features)
+    if choice == "none":
+        features = jnp.zeros_like(features)  # geometry only
     return dict(
         points=normalize.normalize_positions(nrm, obs["points"]),
-        features=normalize.normalize_features(nrm, features),
+        features=features,
         lang=obs["lang"],
         proprio=normalize.normalize_pose(nrm, obs["proprio"]),
         query_points=normalize.normalize_positions(nrm, obs["query_points"]),
