@@ -427,7 +427,8 @@ def generalisation(records) -> str:
     """Markdown table of the ``ppi`` cells that were scored on generalisation scenes, or "".
 
     A row per (task, preset label): the default scene's success and each scene's, with the
-    scene's share of the default's in parentheses (the mean over the cell's seeds).
+    scene's share of the default's in parentheses (the means over the training seeds, whose
+    number is the row's ``seeds``).
     """
     cells_by_key = scored_cells(records)
     if not cells_by_key:
@@ -439,8 +440,8 @@ def generalisation(records) -> str:
         f"(the aim: >= {100 * visual:.0f} % on the visual scenes, >= {100 * size:.0f} % on "
         "`unseen_size`).",
         "",
-        "| task | preset | episodes | default | " + " | ".join(SCENE_ORDER) + " |",
-        "|" + "---|" * (4 + len(SCENE_ORDER)),
+        "| task | preset | seeds | episodes | default | " + " | ".join(SCENE_ORDER) + " |",
+        "|" + "---|" * (5 + len(SCENE_ORDER)),
     ]
     for (task, label), recs in cells_by_key:
         default = sum(r["success_rate"] for r in recs) / len(recs)
@@ -454,7 +455,7 @@ def generalisation(records) -> str:
             share = f" ({100 * rate / default:.0f} %)" if default > 0 else ""
             cells.append(f"{_pct(rate)}{share}")
         episodes = sorted({v["episodes"] for r in recs for v in r["variants"].values()})
-        lines.append(f"| {task} | `{label}` | {'/'.join(map(str, episodes))} | "
+        lines.append(f"| {task} | `{label}` | {len(recs)} | {'/'.join(map(str, episodes))} | "
                      f"{_pct(default)} | " + " | ".join(cells) + " |")  # fmt: skip
     return "\n".join(lines)
 

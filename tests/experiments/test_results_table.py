@@ -117,7 +117,7 @@ def test_generalisation_rows_give_each_scenes_share_of_the_default():
     row = next(ln for ln in lines if ln.startswith("| lift_ball")).split(" | ")
     header = next(ln for ln in lines if ln.startswith("| task")).split(" | ")
     cell = dict(zip(header, row, strict=True))
-    assert cell["default"] == "70.0" and cell["episodes"] == "200"
+    assert cell["default"] == "70.0" and cell["episodes"] == "200" and cell["seeds"] == "2"
     assert cell["unseen_color"] == "40.0 (57 %)"  # 0.4 / 0.7
     assert cell["lighting_dark"] == "20.0 (29 %)"  # mean of 0.0 and 0.4
     assert results_table.generalisation([_record("push_box")]) == ""
