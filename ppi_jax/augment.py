@@ -59,6 +59,16 @@ def hue_rotation(angle: jax.Array) -> jax.Array:
     return cos * jnp.eye(3) + sin * cross + (1.0 - cos) * outer
 
 
+def _turn_and_light(colors, hue_key, light_key, max_hue: float, lo: float, hi: float):
+    """(B, N, 3) colours -> the same, each sample turned by one hue angle U(-max_hue,
+    max_hue) (:func:`hue_rotation`) and scaled by one factor U(lo, hi); not clipped."""
+    b = colors.shape[0]
+    angle = jax.random.uniform(hue_key, (b,), colors.dtype, -max_hue, max_hue)
+    factor = jax.random.uniform(light_key, (b, 1, 1), colors.dtype, lo, hi)
+    turned = jnp.einsum("bij,bnj->bni", hue_rotation(angle).astype(colors.dtype), colors)
+    return turned * factor
+
+
 def jitter_colors(
     batch: dict, key: jax.Array, brightness: tuple[float, float] = (1.0, 1.0),
     max_hue: float = 0.0, point_std: float = 0.0,
@@ -87,12 +97,8 @@ def jitter_colors(
     colors = batch["features"]
     if colors.shape[-1] != 3:
         raise ValueError(f"colour jitter needs 3-channel colour features, got {colors.shape}")
-    b = colors.shape[0]
     hue_key, light_key, noise_key = jax.random.split(key, 3)
-    angle = jax.random.uniform(hue_key, (b,), colors.dtype, -max_hue, max_hue)
-    factor = jax.random.uniform(light_key, (b, 1, 1), colors.dtype, lo, hi)
-    colors = jnp.einsum("bij,bnj->bni", hue_rotation(angle).astype(colors.dtype), colors)
-    colors = colors * factor
+    colors = _turn_and_light(colors, hue_key, light_key, max_hue, lo, hi)
     if point_std:
         colors = colors + point_std * jax.random.normal(noise_key, colors.shape, colors.dtype)
     return {**batch, "features": jnp.clip(colors, 0.0, 1.0)}
@@ -133,10 +139,6 @@ def jitter_object_colors(
             f"object colour jitter needs (B, N, 3) colours and a (B, N) mask, got "
             f"{colors.shape} and {mask.shape}"
         )
-    b = colors.shape[0]
     hue_key, light_key = jax.random.split(key)
-    angle = jax.random.uniform(hue_key, (b,), colors.dtype, -max_hue, max_hue)
-    factor = jax.random.uniform(light_key, (b, 1, 1), colors.dtype, lo, hi)
-    turned = jnp.einsum("bij,bnj->bni", hue_rotation(angle).astype(colors.dtype), colors)
-    turned = jnp.clip(turned * factor, 0.0, 1.0)
+    turned = jnp.clip(_turn_and_light(colors, hue_key, light_key, max_hue, lo, hi), 0.0, 1.0)
     return {**batch, "features": jnp.where(mask[..., None], turned, colors)}
