@@ -125,17 +125,26 @@ def scaled_config(
     config: ml_collections.ConfigDict, size_keys: tuple[str, ...], variant: Variant
 ) -> ml_collections.ConfigDict:
     """A copy of ``config`` with the ``size_keys`` values (floats or float tuples) scaled."""
+    if variant.size_scale != 1.0 and not size_keys:
+        raise ValueError(f"variant {variant.name!r} needs the task to name its size_keys")
+    return scale_sizes(config, size_keys, variant.size_scale)
+
+
+def scale_sizes(
+    config: ml_collections.ConfigDict, size_keys: tuple[str, ...], scale: float
+) -> ml_collections.ConfigDict:
+    """A copy of ``config`` with the ``size_keys`` values (floats or tuples) times ``scale``."""
     config = ml_collections.ConfigDict(config)
-    if variant.size_scale == 1.0:
+    if scale == 1.0:
         return config
     if not size_keys:
-        raise ValueError(f"variant {variant.name!r} needs the task to name its size_keys")
+        raise ValueError("scaling the object's size needs the task to name its size_keys")
     for key in size_keys:
         value = config[key]
         if isinstance(value, (tuple, list)):
-            config[key] = tuple(float(x) * variant.size_scale for x in value)
+            config[key] = tuple(float(x) * scale for x in value)
         else:
-            config[key] = float(value) * variant.size_scale
+            config[key] = float(value) * scale
     return config
 
 

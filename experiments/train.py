@@ -71,6 +71,13 @@ def validate(config: ml_collections.ConfigDict) -> None:
     d, e = config.demos, config.eval
     for name in ("num_episodes", "batch", "settle_steps", "num_points"):
         _positive_int(d[name], f"demos.{name}")
+    scales = d.get("size_scales", ())
+    if not isinstance(scales, tuple | list) or not all(
+        isinstance(x, int | float) and not isinstance(x, bool) and x > 0 for x in scales
+    ):
+        raise errors.ConfigError(
+            f"config.demos.size_scales must be a list of positive size factors, got {scales!r}"
+        )
     if d.num_points < config.model.num_points:
         raise errors.ConfigError(
             f"config.demos.num_points={d.num_points} < model.num_points="
@@ -126,15 +133,20 @@ def check_store_task(config, env=None) -> None:
     """Refuses a store made in another task than the one the run trains and evaluates.
 
     The task is the env's (``env.name``) when one is given, else ``config.task``;
-    the store's is its ``task`` attribute. No store yet: nothing to check.
+    the store's is its ``task`` attribute, for ``data.path`` and each of
+    ``data.extra_paths``. No store yet: nothing to check.
     """
+    wanted = env.name if env is not None else config.task
+    for path in (config.data.path, *config.data.get("extra_paths", ())):
+        _check_one_store_task(path, wanted)
+
+
+def _check_one_store_task(path: str, wanted: str) -> None:
     from ppi_jax import data
 
-    path = config.data.path
     if not os.path.exists(path):
         return
     stored = data.open_store(path)[1].get("task")
-    wanted = env.name if env is not None else config.task
     if stored != wanted:
         held = "no task attribute" if stored is None else f"{stored!r} demonstrations"
         raise errors.StoreError(
@@ -142,6 +154,39 @@ def check_store_task(config, env=None) -> None:
             f"--config.data.path at a {wanted} store (a path with no store is generated "
             "there), or use the config of the store's task"
         )
+
+
+def size_store_path(path: str, scale: float) -> str:
+    """Where the demonstrations of object size ``scale`` go beside the store ``path``:
+    ``data/lift_ball.zarr``, 0.9 -> ``data/lift_ball_size0.9.zarr``."""
+    root, ext = os.path.splitext(os.path.normpath(path))
+    return f"{root}_size{float(scale):g}{ext}"
+
+
+def size_stores(config) -> list[tuple[str, float]]:
+    """``(path, size scale)`` of every store the run trains on: ``data.path`` at scale 1,
+    then one store per ``demos.size_scales`` entry other than 1 (its own object size)."""
+    scales = [float(s) for s in config.demos.get("size_scales", ())]
+    return [(config.data.path, 1.0)] + [
+        (size_store_path(config.data.path, s), s) for s in dict.fromkeys(scales) if s != 1.0
+    ]
+
+
+def with_size_stores(config):
+    """``config`` with ``data.extra_paths`` naming the stores of ``demos.size_scales``
+    (unchanged when there are none)."""
+    extra = [path for path, _ in size_stores(config)[1:]]
+    if not extra:
+        return config
+    if tuple(config.data.extra_paths) not in ((), tuple(extra)):
+        raise errors.ConfigError(
+            f"config.demos.size_scales makes the extra stores {extra}, but "
+            f"config.data.extra_paths names {list(config.data.extra_paths)}: set one of them"
+        )
+    out = ml_collections.ConfigDict(config.to_dict())
+    out.data.extra_paths = tuple(extra)
+    out.lock()
+    return out
 
 
 def with_epoch_budget(config):
@@ -155,8 +200,14 @@ def with_epoch_budget(config):
         return config
     from ppi_jax import data
 
-    ends = np.asarray(data.inspect_store(config.data.path)["episode_ends"])
-    lengths = np.diff(np.concatenate([[0], ends]))
+    per_store = int(config.data.get("episodes_per_store", 0))
+    lengths = []
+    for path in (config.data.path, *config.data.get("extra_paths", ())):
+        ends = np.asarray(data.inspect_store(path)["episode_ends"])
+        ends = ends[:per_store] if per_store > 0 else ends
+        lengths.append(np.diff(np.concatenate([[0], ends])))
+    lengths = np.concatenate(lengths)
+    ends = np.cumsum(lengths)
     train_eps, _ = data.split_episodes(len(ends), config.data.val_fraction, int(config.seed))
     frames = int(lengths[train_eps].sum())
     steps = math.ceil(config.train_epochs * frames / config.train.batch_size)
@@ -181,34 +232,54 @@ def store_lock(path: str):
 
 
 def ensure_demos(config, env=None, log=print) -> None:
-    """Generates (or completes) the demonstration store when it is short of episodes.
+    """Generates (or completes) each store of :func:`size_stores` short of episodes.
 
-    Under :func:`store_lock`: a second process wanting the same store waits, then
-    finds it complete.
+    ``demos.num_episodes`` each, or ``data.episodes_per_store`` where that is smaller
+    (the trainer reads no more). Under :func:`store_lock`: a second process wanting
+    the same store waits, then finds it complete.
     """
-    path, d = config.data.path, config.demos
-    if committed_episodes(path) >= d.num_episodes or not d.generate:
-        return
-    with store_lock(path):
-        _make_demos(config, env, log)
+    d = config.demos
+    wanted = int(d.num_episodes)
+    per_store = int(config.data.get("episodes_per_store", 0))
+    for path, scale in size_stores(config):
+        num = min(wanted, per_store) if per_store > 0 and scale != 1.0 else wanted
+        if committed_episodes(path) >= num or not d.generate:
+            continue
+        with store_lock(path):
+            _make_demos(config, path, num, scaled_env(config, scale, env), log)
 
 
-def _make_demos(config, env, log) -> None:
-    path, d = config.data.path, config.demos
+def scaled_env(config, scale: float, env=None):
+    """The demonstrations' env with the tracked object's size (``TaskDef.size_keys``)
+    times ``scale``: ``env`` itself (or, when None, the task's with the demos' cloud
+    size) at scale 1."""
+    from envs_mjx import registry, variants
+
+    if scale == 1.0:
+        return env
+    base = registry.default_config(config.task) if env is None else env.config
+    if env is None:
+        base.num_points = int(config.demos.num_points)
+    task = registry.task_def(config.task)
+    return registry.load(config.task, config=variants.scale_sizes(base, task.size_keys, scale))
+
+
+def _make_demos(config, path: str, num_episodes: int, env, log) -> None:
+    d = config.demos
     have = committed_episodes(path)
-    if have >= d.num_episodes:
+    if have >= num_episodes:
         return
     from envs_mjx import demos, registry
 
     env = env or registry.load(config.task, num_points=d.num_points)
-    log(f"generating {d.num_episodes} {config.task} demonstrations into {path} (have {have})")
+    log(f"generating {num_episodes} {config.task} demonstrations into {path} (have {have})")
     start = time.perf_counter()
     summary = demos.generate_demos(
-        env, path, d.num_episodes, seed=d.seed, batch=d.batch, settle_steps=d.settle_steps
+        env, path, num_episodes, seed=d.seed, batch=d.batch, settle_steps=d.settle_steps
     )
     if not summary["complete"]:
         raise RuntimeError(
-            f"the expert produced only {summary['num_episodes']} of {d.num_episodes} "
+            f"the expert produced only {summary['num_episodes']} of {num_episodes} "
             f"successful episodes in {summary['attempts']} attempts"
         )
     log(f"demonstrations ready in {time.perf_counter() - start:.0f} s")
@@ -322,6 +393,7 @@ def run(config, workdir: str, *, do_eval: bool = True, env=None, log=print) -> d
     from ppi_jax import train
 
     validate(config)
+    config = with_size_stores(config)
     start = time.perf_counter()
     check_store_task(config, env)
     ensure_demos(config, env=env, log=log)

@@ -616,18 +616,106 @@ def input_crop(data_cfg) -> tuple | None:
     return np.asarray(lo, np.float32), np.asarray(hi, np.float32)
 
 
+# Label arrays by what they are indexed with (``compute_labels``).
+_FRAME_LABELS = ("actions", "keyposes", "pointflow")
+_EPISODE_LABELS = ("query_points", "pos_lo", "pos_hi", "feat_lo", "feat_hi")
+# Store attributes that must agree between the stores of one dataset.
+_SHARED_ATTRS = ("task", "instructions", "tracked_object", "n_objects")
+
+
+def first_episodes(store: dict, lab: dict, num: int) -> tuple[dict, dict]:
+    """A store (``read_store``) and its labels cut to their first ``num`` episodes.
+
+    ``num`` 0, or at least the store's episodes, keeps them whole (the same dicts).
+    """
+    ends = store["episode_ends"]
+    if num <= 0 or num >= len(ends):
+        return store, lab
+    frames, keyframes = int(ends[num - 1]), int(lab["keyframe_ends"][num - 1])
+    store = {
+        **store,
+        "data": {name: value[:frames] for name, value in store["data"].items()},
+        "meta": {name: value[:num] for name, value in store["meta"].items()},
+        "episode_ends": ends[:num],
+    }
+    lab = {
+        **{name: lab[name][:frames] for name in _FRAME_LABELS},
+        **{name: lab[name][:num] for name in _EPISODE_LABELS},
+        "keyframes": lab["keyframes"][:keyframes],
+        "keyframe_ends": lab["keyframe_ends"][:num],
+    }
+    return store, lab
+
+
+def concat_stores(parts: list[tuple[dict, dict]]) -> tuple[dict, dict]:
+    """One store and its labels from several ``(store, labels)``, episodes in order.
+
+    The attributes are the first store's; frame and episode indices (episode and
+    keyframe ends) are offset by the stores before.
+    """
+    if len(parts) == 1:
+        return parts[0]
+    stores, labs = [p[0] for p in parts], [p[1] for p in parts]
+    frame_offsets = np.cumsum([0] + [int(s["episode_ends"][-1]) for s in stores[:-1]])
+    kf_offsets = np.cumsum([0] + [len(lab["keyframes"]) for lab in labs[:-1]])
+    meta_names = set.intersection(*(set(s["meta"]) for s in stores))
+    store = {
+        **stores[0],
+        "data": {name: np.concatenate([s["data"][name] for s in stores]) for name in REQUIRED_DATA},
+        "meta": {name: np.concatenate([s["meta"][name] for s in stores]) for name in meta_names},
+        "episode_ends": np.concatenate(
+            [s["episode_ends"] + off for s, off in zip(stores, frame_offsets, strict=True)]
+        ),
+    }
+    lab = {name: np.concatenate([x[name] for x in labs]) for name in (
+        *_FRAME_LABELS, *_EPISODE_LABELS, "keyframes")}  # fmt: skip
+    lab["keyframe_ends"] = np.concatenate(
+        [x["keyframe_ends"] + off for x, off in zip(labs, kf_offsets, strict=True)]
+    )
+    return store, lab
+
+
+def _check_same_scene(paths: list[str], stores: list[dict]) -> None:
+    """Refuses stores of one dataset that differ in task, instructions, objects or cloud."""
+    first = stores[0]
+    for path, store in zip(paths[1:], stores[1:], strict=True):
+        for key in _SHARED_ATTRS:
+            if store["attrs"].get(key) != first["attrs"].get(key):
+                raise errors.StoreError(
+                    f"{path}: its {key} {store['attrs'].get(key)!r} differs from "
+                    f"{first['attrs'].get(key)!r} of {paths[0]}: the stores of one "
+                    "dataset (data.path and data.extra_paths) must share it"
+                )
+        if store["data"]["points"].shape[1] != first["data"]["points"].shape[1]:
+            raise errors.StoreError(
+                f"{path}: frames of {store['data']['points'].shape[1]} points, "
+                f"{paths[0]}: {first['data']['points'].shape[1]}; the stores of one dataset "
+                "need the same cloud size"
+            )
+
+
 def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
-    """Reads a store, its (cached) labels, splits it and fits the normaliser.
+    """Reads a store (and ``data.extra_paths``), its cached labels, splits it, fits the normaliser.
 
     Args:
       path: the zarr store.
       model_cfg: ``presets.model_config`` (num_points, num_query, horizon, ...).
       data_cfg: ``val_fraction, cooldown, pad_to, vel_threshold, arm_joints,
-        normalizer``, optionally ``crop_lo, crop_hi`` (see
-        ``ppi_jax.train.default_config``).
+        normalizer``, optionally ``crop_lo, crop_hi``, ``extra_paths`` (stores of the
+        same task whose episodes follow ``path``'s, e.g. demonstrations of other object
+        sizes) and ``episodes_per_store`` (> 0: the first that many episodes of each
+        store) (see ``ppi_jax.train.default_config``).
       seed: split seed.
     """
-    store = read_store(path)
+    paths = [path, *data_cfg.get("extra_paths", ())]
+    per_store = int(data_cfg.get("episodes_per_store", 0))
+    settings = label_settings(model_cfg, data_cfg)
+    parts = []
+    for p in paths:
+        store = read_store(p)
+        parts.append(first_episodes(store, load_labels(p, store, settings), per_store))
+    _check_same_scene(paths, [s for s, _ in parts])
+    store, lab = concat_stores(parts)
     data = store["data"]
     n = data["points"].shape[1]
     if int(model_cfg.num_points) > n:
@@ -648,7 +736,12 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
             f"{path}: {num_instr} instructions do not fit a one-hot of "
             f"model.lang_dim={model_cfg.lang_dim}"
         )
-    lab = load_labels(path, store, label_settings(model_cfg, data_cfg))
+    identity = store_identity(parts[0][0])
+    if len(parts) > 1:
+        identity["extra_stores"] = [
+            {"path": os.path.abspath(p), **store_identity(s)}
+            for p, (s, _) in zip(paths[1:], parts[1:], strict=True)
+        ]
     train_eps, val_eps = split_episodes(len(ends), float(data_cfg.val_fraction), seed)
     lengths = np.diff(np.concatenate([[0], ends]))
     episode = np.repeat(np.arange(len(ends), dtype=np.int32), lengths)
@@ -676,7 +769,7 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
         lang_dim=int(model_cfg.lang_dim),
         crop=input_crop(data_cfg),
         attrs=store["attrs"],
-        identity=store_identity(store),
+        identity=identity,
         object_points=observation.query_candidates(
             data["segment"], int(store["attrs"].get("tracked_object", 0)), xp=np
         ),

@@ -68,6 +68,10 @@ def default_config() -> ml_collections.ConfigDict:
     c.data = ml_collections.ConfigDict(
         dict(
             path="",
+            # Further stores of the same task whose episodes join path's (demonstrations
+            # of other object sizes, say); the evaluation scene stays path's.
+            extra_paths=(),
+            episodes_per_store=0,  # > 0: only the first this many episodes of each store
             val_fraction=0.2,  # of the episodes, held out for the validation loss
             cooldown=10,  # keyframe stop cooldown (PPI: 10)
             pad_to=10,  # keyframes per episode after padding
@@ -197,6 +201,12 @@ def validate_config(config, num_devices: int | None = None) -> None:
         raise errors.ConfigError(
             f"config.data.path must name a demonstration store, got {d.path!r}"
         )
+    extra = d.get("extra_paths", ())
+    if not isinstance(extra, tuple | list) or not all(isinstance(p, str) and p for p in extra):
+        raise errors.ConfigError(
+            f"config.data.extra_paths must be a list of store paths, got {extra!r}"
+        )
+    _number(d.get("episodes_per_store", 0), "data.episodes_per_store", integer=True, lo=0)
     _number(d.val_fraction, "data.val_fraction", lo=0.0, hi=0.99)
     for name in ("cooldown", "pad_to"):
         _number(d[name], f"data.{name}", integer=True, lo=0)

@@ -130,6 +130,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             seed=0,
             settle_steps=10,
             num_points=max(2048, num_points),  # env cloud size; the trainer subsamples
+            # Object sizes (factors on the task's size_keys) of further stores whose
+            # demonstrations join data.path's (experiments.train.size_stores); () : none.
+            size_scales=(),
         )
     )
     c.eval = ml_collections.ConfigDict(

@@ -143,6 +143,70 @@ def test_invisible_object_names_the_episode(tmp_path):
         data.load_dataset(path, model_config(), data_config(), 0)
 
 
+# ------------------------------------------------------------------ several stores
+@pytest.fixture(scope="module")
+def second_store(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("stores") / "other.zarr")
+    data.write_synthetic_store(path, num_episodes=4, episode_len=T_EP + 4, num_points=N_PTS,
+                               seed=11)  # fmt: skip
+    return path
+
+
+def _episode_arrays(ds, e):
+    frames = np.flatnonzero(ds.episode == e)
+    return {
+        "points": ds.points[frames], "colors": ds.colors[frames], "actions": ds.actions[frames],
+        "keyposes": ds.keyposes[frames], "pointflow": ds.pointflow[frames],
+        "query_points": ds.query_points[e], "keyframes": ds.keyframes[e],
+    }  # fmt: skip
+
+
+def test_extra_stores_append_their_episodes_with_their_own_labels(
+    store_path, second_store, dataset
+):
+    """Episode k of the joined dataset is episode k of its store, labels included."""
+    other = data.load_dataset(second_store, model_config(), data_config(), 0)
+    joined = data.load_dataset(
+        store_path, model_config(), data_config(extra_paths=(second_store,)), 0
+    )
+    assert len(joined.keyframes) == 5 + 4 and len(joined.points) == 5 * T_EP + 4 * (T_EP + 4)
+    for e, (source, k) in enumerate([(dataset, i) for i in range(5)] +
+                                    [(other, i) for i in range(4)]):  # fmt: skip
+        ours, theirs = _episode_arrays(joined, e), _episode_arrays(source, k)
+        for name, value in theirs.items():
+            np.testing.assert_array_equal(ours[name], value, err_msg=f"episode {e} {name}")
+    # One split and one normaliser over all nine episodes.
+    assert sorted([*joined.train_episodes, *joined.val_episodes]) == list(range(9))
+    assert joined.identity["extra_stores"][0]["num_episodes"] == 4
+    assert "extra_stores" not in dataset.identity
+
+
+def test_episodes_per_store_keeps_the_first_episodes_of_each(store_path, second_store):
+    full = data.load_dataset(store_path, model_config(), data_config(), 0)
+    other = data.load_dataset(second_store, model_config(), data_config(), 0)
+    cut = data.load_dataset(
+        store_path, model_config(),
+        data_config(extra_paths=[second_store], episodes_per_store=2), 0,
+    )  # fmt: skip
+    assert len(cut.keyframes) == 4 and len(cut.points) == 2 * T_EP + 2 * (T_EP + 4)
+    for e, (source, k) in enumerate([(full, 0), (full, 1), (other, 0), (other, 1)]):
+        for name, value in _episode_arrays(source, k).items():
+            np.testing.assert_array_equal(_episode_arrays(cut, e)[name], value, err_msg=name)
+    assert cut.identity["num_episodes"] == 2
+
+
+def test_stores_of_other_clouds_or_tasks_are_refused(tmp_path, store_path):
+    small = str(tmp_path / "small.zarr")
+    data.write_synthetic_store(small, num_episodes=2, episode_len=T_EP, num_points=N_PTS - 8)
+    with pytest.raises(ValueError, match=r"small.zarr: frames of 40 points.*same cloud size"):
+        data.load_dataset(store_path, model_config(), data_config(extra_paths=[small]), 0)
+    other_task = str(tmp_path / "task.zarr")
+    data.write_synthetic_store(other_task, num_episodes=2, episode_len=T_EP, num_points=N_PTS)
+    zarr.open_group(other_task, mode="r+").attrs["task"] = "push_box"
+    with pytest.raises(ValueError, match=r"task.zarr: its task 'push_box' differs"):
+        data.load_dataset(store_path, model_config(), data_config(extra_paths=[other_task]), 0)
+
+
 # ------------------------------------------------------------------------- labels
 def test_labels_match_labels_module_per_episode(store_path, dataset):
     store = data.read_store(store_path)
