@@ -211,6 +211,33 @@ def commit() -> str:
     return head + ("+dirty" if dirty else "")
 
 
+def code_digest(repo: str, rev: str) -> str | None:
+    """A digest of the git trees of ``CODE_PATHS`` at ``rev`` in ``repo`` (None without
+    git): commits that change only other files (documents, results) share it."""
+    try:
+        trees = subprocess.run(["git", "rev-parse", *(f"{rev}:{p}" for p in CODE_PATHS)],
+                               cwd=repo, capture_output=True, text=True,
+                               check=True).stdout.split()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return hashlib.sha256(" ".join(trees).encode()).hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """The process's code apart from the rest of the repository: :func:`code_digest` of
+    the commit it started on, with ``+dirty`` as in :func:`commit`; without git, the
+    commit of ``$PPI_JAX_COMMIT`` (or "unknown")."""
+    version = commit()
+    if os.environ.get("PPI_JAX_COMMIT") or version == "unknown":
+        return version
+    here = os.path.dirname(os.path.abspath(__file__))
+    digest = code_digest(os.path.dirname(here), version.removesuffix("+dirty"))
+    if digest is None:
+        return version
+    return f"code-{digest}" + ("+dirty" if version.endswith("+dirty") else "")
+
+
 def _scaled(value, scale: float):
     return None if value is None else float(value) * scale
 
@@ -353,10 +380,11 @@ SCENE_RECORDS = "scene_evals"
 
 def scene_key(config, variant: str, episodes: int, trained: dict) -> dict:
     """What a scene's evaluation depends on: the scene, the episodes, the trained run
-    (its last and best steps), the cell's config (eval settings included) and the code."""
+    (its last and best steps), the cell's config (eval settings included) and the code
+    (:func:`code_version`: a commit of documents or results in between keeps the scene)."""
     return {"variant": variant, "episodes": int(episodes), "step": trained.get("step"),
             "best_step": trained.get("best_step"), "config_hash": config_hash(config),
-            "commit": commit()}  # fmt: skip
+            "code": code_version()}  # fmt: skip
 
 
 def scene_record_path(workdir: str, variant: str) -> str:

@@ -276,3 +276,26 @@ def test_compile_cache_keeps_the_one_the_process_has(tmp_path):
         assert jax.config.jax_compilation_cache_dir == path
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_code_digest_ignores_commits_outside_the_code(tmp_path):
+    """A kept scene survives a commit of documents, not one of the code."""
+    import subprocess
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    def commit_file(path, text):
+        (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / path).write_text(text)
+        git("add", path)
+        git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", path)
+        return sweep.code_digest(str(tmp_path), "HEAD")
+
+    git("init", "-q")
+    for name in sweep.CODE_PATHS:
+        first = commit_file(f"{name}/__init__.py", "")
+    assert commit_file("docs/results.md", "a table") == first
+    assert commit_file("results/cpu/x.json", "{}") == first
+    assert commit_file("experiments/sweep.py", "x = 1") != first
+    assert sweep.code_digest(str(tmp_path / "nowhere"), "HEAD") is None
