@@ -125,20 +125,20 @@ def scaled_config(
     config: ml_collections.ConfigDict, size_keys: tuple[str, ...], variant: Variant
 ) -> ml_collections.ConfigDict:
     """A copy of ``config`` with the ``size_keys`` values (floats or float tuples) scaled."""
-    if variant.size_scale != 1.0 and not size_keys:
-        raise ValueError(f"variant {variant.name!r} needs the task to name its size_keys")
-    return scale_sizes(config, size_keys, variant.size_scale)
+    return scale_sizes(config, size_keys, variant.size_scale, who=f"variant {variant.name!r}")
 
 
 def scale_sizes(
-    config: ml_collections.ConfigDict, size_keys: tuple[str, ...], scale: float
-) -> ml_collections.ConfigDict:
-    """A copy of ``config`` with the ``size_keys`` values (floats or tuples) times ``scale``."""
+    config: ml_collections.ConfigDict, size_keys: tuple[str, ...], scale: float,
+    who: str = "scaling the object's size",
+) -> ml_collections.ConfigDict:  # fmt: skip
+    """A copy of ``config`` with the ``size_keys`` values (floats or tuples) times ``scale``
+    (``who`` names the caller in the error for a task without size_keys)."""
     config = ml_collections.ConfigDict(config)
     if scale == 1.0:
         return config
     if not size_keys:
-        raise ValueError("scaling the object's size needs the task to name its size_keys")
+        raise ValueError(f"{who} needs the task to name its size_keys")
     for key in size_keys:
         value = config[key]
         if isinstance(value, (tuple, list)):

@@ -207,8 +207,7 @@ def with_epoch_budget(config):
         ends = ends[:per_store] if per_store > 0 else ends
         lengths.append(np.diff(np.concatenate([[0], ends])))
     lengths = np.concatenate(lengths)
-    ends = np.cumsum(lengths)
-    train_eps, _ = data.split_episodes(len(ends), config.data.val_fraction, int(config.seed))
+    train_eps, _ = data.split_episodes(len(lengths), config.data.val_fraction, int(config.seed))
     frames = int(lengths[train_eps].sum())
     steps = math.ceil(config.train_epochs * frames / config.train.batch_size)
     out = ml_collections.ConfigDict(config.to_dict())
@@ -246,17 +245,16 @@ def ensure_demos(config, env=None, log=print) -> None:
         if committed_episodes(path) >= num or not d.generate:
             continue
         with store_lock(path):
-            _make_demos(config, path, num, scaled_env(config, scale, env), log)
+            _make_demos(config, path, num, scale, env, log)
 
 
 def scaled_env(config, scale: float, env=None):
-    """The demonstrations' env with the tracked object's size (``TaskDef.size_keys``)
-    times ``scale``: ``env`` itself (or, when None, the task's with the demos' cloud
-    size) at scale 1."""
+    """The demonstrations' env: ``env`` (when None, the task's with the demos' cloud
+    size) with the tracked object's size (``TaskDef.size_keys``) times ``scale``."""
     from envs_mjx import registry, variants
 
     if scale == 1.0:
-        return env
+        return env or registry.load(config.task, num_points=int(config.demos.num_points))
     base = registry.default_config(config.task) if env is None else env.config
     if env is None:
         base.num_points = int(config.demos.num_points)
@@ -264,14 +262,14 @@ def scaled_env(config, scale: float, env=None):
     return registry.load(config.task, config=variants.scale_sizes(base, task.size_keys, scale))
 
 
-def _make_demos(config, path: str, num_episodes: int, env, log) -> None:
+def _make_demos(config, path: str, num_episodes: int, scale: float, env, log) -> None:
     d = config.demos
     have = committed_episodes(path)
     if have >= num_episodes:
         return
-    from envs_mjx import demos, registry
+    from envs_mjx import demos
 
-    env = env or registry.load(config.task, num_points=d.num_points)
+    env = scaled_env(config, scale, env)
     log(f"generating {num_episodes} {config.task} demonstrations into {path} (have {have})")
     start = time.perf_counter()
     summary = demos.generate_demos(
