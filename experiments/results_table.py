@@ -360,8 +360,11 @@ def seed_finding(summaries: dict, variant: str) -> str:
     """One sentence on the tasks where full PPI and ``variant`` both have >= 2 training
     seeds: on how many PPI's seed mean is higher, the mean and range of its lead, and the
     widest seed spread (max - min) of the two there ("" where no task has both)."""
-    tasks = [t for t, _ in paper_results.TASKS
-             if all(summaries.get((t, v), {}).get("seeds", 0) >= 2 for v in ("ppi", variant))]
+    tasks = [
+        t
+        for t, _ in paper_results.TASKS
+        if all(summaries.get((t, v), {}).get("seeds", 0) >= 2 for v in ("ppi", variant))
+    ]
     if not tasks:
         return ""
     leads = [summaries[(t, "ppi")]["mean"] - summaries[(t, variant)]["mean"] for t in tasks]
@@ -369,11 +372,13 @@ def seed_finding(summaries: dict, variant: str) -> str:
                for t in tasks for v in ("ppi", variant)}  # fmt: skip
     widest = max(spreads, key=spreads.get)
     higher = sum(lead > 0 for lead in leads)
-    return (f" On the {len(tasks)} task(s) where full PPI and `{variant}` both have 2 or "
-            f"more training seeds, PPI's seed mean is the higher on {higher}, by "
-            f"{100 * sum(leads) / len(leads):+.1f} points on average (from "
-            f"{100 * min(leads):+.1f} to {100 * max(leads):+.1f}); the seed spreads (max - "
-            f"min) reach {100 * spreads[widest]:.1f} points ({widest[0]} `{widest[1]}`).")
+    return (
+        f" On the {len(tasks)} task(s) where full PPI and `{variant}` both have 2 or "
+        f"more training seeds, PPI's seed mean is the higher on {higher}, by "
+        f"{100 * sum(leads) / len(leads):+.1f} points on average (from "
+        f"{100 * min(leads):+.1f} to {100 * max(leads):+.1f}); the seed spreads (max - "
+        f"min) reach {100 * spreads[widest]:.1f} points ({widest[0]} `{widest[1]}`)."
+    )
 
 
 def bar_and_whiskers(summary: dict) -> tuple[float, float, float]:

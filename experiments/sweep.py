@@ -124,16 +124,29 @@ def cells_left(cells: list[Cell], results_dir: str, retry_failed: bool = False) 
     return left
 
 
-def estimate_cell_s(preset: str, results_dir: str) -> float | None:
-    """Mean total wall time of the preset's finished cells, else the built-in figure."""
-    totals = [
-        sum(r["wall_s"].values())
-        for r in iter_records(results_dir)
-        if record_label(r) == preset and r.get("status") == "done"
-    ]
-    if totals:
-        return float(sum(totals) / len(totals))
-    return FALLBACK_CELL_S.get(preset)
+def _ran_here(record: dict, here: str) -> bool:
+    """Whether a results record was trained and evaluated on the machine ``here``."""
+    return record.get("machine") == here and record.get("train_machine") in (here, None)
+
+
+def estimate_cell_s(cell: Cell, records: list[dict], here: str) -> float | None:
+    """Seconds ``cell`` is expected to take: the mean total wall time of the finished
+    cells of its preset label (``records``, e.g. ``list(iter_records(results_dir))``)
+    that ran on this machine (``here``: :func:`machine`) and have its task; failing
+    those, of its label's cells of this machine, then of its task on any machine, then
+    of any; with none, the built-in figure of its preset (None where there is none)."""
+    done = [r for r in records if record_label(r) == cell.label and r.get("status") == "done"]
+    choices = (
+        lambda r: r.get("task") == cell.task and _ran_here(r, here),
+        lambda r: _ran_here(r, here),
+        lambda r: r.get("task") == cell.task,
+        lambda r: True,
+    )
+    for keep in choices:
+        totals = [sum(r["wall_s"].values()) for r in done if keep(r)]
+        if totals:
+            return float(sum(totals) / len(totals))
+    return FALLBACK_CELL_S.get(cell.preset)
 
 
 def iter_records(results_dir: str):
@@ -596,13 +609,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    per_cell = estimate_cell_s(cells[0].label if cells else args.preset, args.results)
-    total = None if per_cell is None else per_cell * len(left)
+    records, here = list(iter_records(args.results)), machine()
+    seconds_left = [estimate_cell_s(cell, records, here) for cell in left]
+    total = None if None in seconds_left else sum(seconds_left)
     print(f"{len(cells)} cells, {len(cells) - len(left)} finished, {len(left)} left "
-          f"(about {_fmt_s(per_cell)} each, {_fmt_s(total)} in all)")  # fmt: skip
+          f"(about {_fmt_s(total)} in all on {here})")  # fmt: skip
     if args.dry_run:
-        for cell in left:
-            print(f"  {cell.name}")
+        for cell, seconds in zip(left, seconds_left, strict=True):
+            print(f"  {cell.name}: about {_fmt_s(seconds)}")
         return 0
     from absl import logging
 

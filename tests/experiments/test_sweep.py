@@ -61,11 +61,13 @@ def test_scene_groups_expand_without_the_default():
     assert args.scene_variants == ["lighting_dark", "lighting_flicker"]
 
 
-def _write(root, cell, status, success=0.5, wall=100.0):
+def _write(root, cell, status, success=0.5, wall=100.0, machine=None):
+    machine = sweep.machine() if machine is None else machine
     errors.write_json_atomic(
         sweep.result_path(root, cell),
         {**cell._asdict(), "status": status, "success_rate": success,
-         "wall_s": {"demos": 0.0, "train": wall, "eval": 0.0}},
+         "wall_s": {"demos": 0.0, "train": wall, "eval": 0.0},
+         "machine": machine, "train_machine": machine},
     )  # fmt: skip
 
 
@@ -77,8 +79,36 @@ def test_finished_cells_are_skipped_failed_ones_only_on_retry(tmp_path):
     assert sweep.cells_left(cells, root) == [cells[2]]
     assert sweep.cells_left(cells, root, retry_failed=True) == cells[1:]
     # The estimate comes from the finished cells of the preset (failed ones do not count).
-    assert sweep.estimate_cell_s("cpu", root) == pytest.approx(600.0)
-    assert sweep.estimate_cell_s("paper", root) is None
+    records, here = list(sweep.iter_records(root)), sweep.machine()
+    assert sweep.estimate_cell_s(cells[2], records, here) == pytest.approx(600.0)
+    paper = sweep.Cell("lift_ball", "ppi", "paper", 0)
+    assert sweep.estimate_cell_s(paper, records, here) is None
+
+
+def test_the_estimate_prefers_the_cells_of_this_machine_and_task(tmp_path):
+    root = str(tmp_path)
+    cell = sweep.Cell("push_box", "ppi", "cpu", 2)
+    _write(root, cell._replace(seed=0), "done", wall=300.0, machine="a GPU")
+    _write(root, cell._replace(task="lift_ball"), "done", wall=900.0, machine="this CPU")
+    records = list(sweep.iter_records(root))
+    # Only another machine ran the task: this machine's other task is the better guess.
+    assert sweep.estimate_cell_s(cell, records, "this CPU") == pytest.approx(900.0)
+    assert sweep.estimate_cell_s(cell, records, "a GPU") == pytest.approx(300.0)
+    # A machine with no cells: the task's cells elsewhere.
+    assert sweep.estimate_cell_s(cell, records, "a third") == pytest.approx(300.0)
+    _write(root, cell._replace(seed=1), "done", wall=500.0, machine="this CPU")
+    records = list(sweep.iter_records(root))
+    assert sweep.estimate_cell_s(cell, records, "this CPU") == pytest.approx(500.0)
+    # A cell trained on one machine and evaluated on another times neither.
+    mixed = sweep.Cell("push_box", "ppi", "cpu", 3)
+    _write(root, mixed, "done", wall=50.0, machine="this CPU")
+    path = sweep.result_path(root, mixed)
+    errors.write_json_atomic(path, {**sweep.read_record(path), "train_machine": "a GPU"})
+    records = list(sweep.iter_records(root))
+    assert sweep.estimate_cell_s(cell, records, "this CPU") == pytest.approx(500.0)
+    # A tag's cells are timed from the tag's own.
+    tagged = cell._replace(tag="x", overrides=(("train.num_steps", 10),))
+    assert sweep.estimate_cell_s(tagged, records, "this CPU") == sweep.FALLBACK_CELL_S["cpu"]
 
 
 def test_dry_run_lists_the_cells_left(tmp_path, capsys):
@@ -87,8 +117,9 @@ def test_dry_run_lists_the_cells_left(tmp_path, capsys):
     argv = ["--tasks", "lift_ball", "push_box", "--seeds", "0", "--results", root, "--dry_run"]
     assert sweep.main(argv) == 0
     out = capsys.readouterr().out
-    assert "2 cells, 1 finished, 1 left (about 15m00s each, 15m00s in all)" in out
-    assert "cpu/push_box/ppi/seed0" in out and "lift_ball/ppi" not in out.split("\n", 1)[1]
+    assert f"2 cells, 1 finished, 1 left (about 15m00s in all on {sweep.machine()})" in out
+    assert "cpu/push_box/ppi/seed0: about 15m00s" in out
+    assert "lift_ball/ppi" not in out.split("\n", 1)[1]
 
 
 def test_demos_only_makes_each_store_once_and_trains_nothing(tmp_path, monkeypatch):
