@@ -83,13 +83,14 @@ def open_loop_errors(workdir: str, *, frames: int = 64, seed: int = 0, batch_siz
     from experiments import bridge
     from ppi_jax import data
     from ppi_jax import policy as policy_lib
+    from ppi_jax import train
 
     run_config = bridge.load_run_config(workdir)
     if run_config is None:
         raise errors.RunDirError(f"{workdir} has no config.json: not a training run")
     policy, params = policy_lib.load_policy(workdir, which=which, ema=True)
     ds = data.load_dataset(run_config.data.path, policy.config, run_config.data,
-                           int(run_config.seed))  # fmt: skip
+                           train.split_seed(run_config))  # fmt: skip
     sample = jax.jit(policy.sample)
     out = {"workdir": os.path.abspath(workdir), "store": run_config.data.path}
     for split, pool in (("train", ds.train_frames), ("val", ds.val_frames)):

@@ -73,6 +73,9 @@ def default_config() -> ml_collections.ConfigDict:
             extra_paths=(),
             episodes_per_store=0,  # > 0: only the first this many episodes of each store
             val_fraction=0.2,  # of the episodes, held out for the validation loss
+            # Seed of that split; < 0: the run's seed (so a training seed also picks which
+            # episodes are held out), >= 0: this split for every seed.
+            split_seed=-1,
             cooldown=10,  # keyframe stop cooldown (PPI: 10)
             pad_to=10,  # keyframes per episode after padding
             # How the extra frames are placed: "linspace" over the non-keyframe steps (the
@@ -208,6 +211,7 @@ def validate_config(config, num_devices: int | None = None) -> None:
         )
     _number(d.get("episodes_per_store", 0), "data.episodes_per_store", integer=True, lo=0)
     _number(d.val_fraction, "data.val_fraction", lo=0.0, hi=0.99)
+    _number(d.get("split_seed", -1), "data.split_seed", integer=True)
     for name in ("cooldown", "pad_to"):
         _number(d[name], f"data.{name}", integer=True, lo=0)
     _number(d.vel_threshold, "data.vel_threshold", lo=0.0, lo_open=True)
@@ -273,6 +277,13 @@ class TrainState:
     params: Any
     ema_params: Any
     opt_state: Any
+
+
+def split_seed(config) -> int:
+    """The seed of the train / validation split: ``data.split_seed``, or the run's seed
+    where it is negative (or absent, as in the configs of older run directories)."""
+    chosen = int(config.data.get("split_seed", -1))
+    return int(config.seed) if chosen < 0 else chosen
 
 
 def learning_rate_schedule(t) -> optax.Schedule:
@@ -636,7 +647,7 @@ def train_and_evaluate(
     num_devices = mesh.devices.size
     validate_config(config, num_devices)
     t = config.train
-    ds = data.load_dataset(config.data.path, config.model, config.data, int(config.seed))
+    ds = data.load_dataset(config.data.path, config.model, config.data, split_seed(config))
     os.makedirs(workdir, exist_ok=True)
     # The store first: with train_epochs the step budget follows the store, and a changed
     # store would otherwise read as a changed train.num_steps.

@@ -325,6 +325,20 @@ def test_split_is_seeded_disjoint_and_80_20():
         data.split_episodes(5, 1.0, 0)
 
 
+def test_split_seed_fixes_the_split_across_training_seeds():
+    from ppi_jax import train
+
+    config = train.default_config()
+    assert train.split_seed(config) == 0  # < 0: the run's seed
+    config.seed = 3
+    assert train.split_seed(config) == 3
+    config.data.split_seed = 0
+    assert train.split_seed(config) == 0
+    # Run directories written before the key existed split by their seed.
+    del config.data["split_seed"]
+    assert train.split_seed(config) == 3
+
+
 def test_frames_follow_the_episode_split(dataset):
     assert set(dataset.episode[dataset.train_frames]) == set(dataset.train_episodes.tolist())
     assert set(dataset.episode[dataset.val_frames]) == set(dataset.val_episodes.tolist())

@@ -344,6 +344,23 @@ def test_batch_must_split_over_devices():
         train.validate_config(cfg, num_devices=2)
 
 
+def test_the_trainer_splits_the_store_by_split_seed(tmp_path, monkeypatch):
+    seen = []
+
+    def load_dataset(path, model_cfg, data_cfg, seed):
+        seen.append(seed)
+        raise KeyboardInterrupt  # stop before any training
+
+    monkeypatch.setattr(data, "load_dataset", load_dataset)
+    cfg = tiny_config(str(tmp_path / "store.zarr"))
+    cfg.seed = 2
+    for chosen in (-1, 5):
+        cfg.data.split_seed = chosen
+        with pytest.raises(KeyboardInterrupt):
+            train.train_and_evaluate(cfg, str(tmp_path / "run"))
+    assert seen == [2, 5]
+
+
 def test_bad_config_fails_before_any_work(tmp_path):
     cfg = tiny_config(str(tmp_path / "missing.zarr"))
     cfg.train.ema_power = 0.0
