@@ -81,9 +81,8 @@ def open_loop_errors(workdir: str, *, frames: int = 64, seed: int = 0, batch_siz
     import jax
 
     from experiments import bridge
-    from ppi_jax import data
+    from ppi_jax import data, train
     from ppi_jax import policy as policy_lib
-    from ppi_jax import train
 
     run_config = bridge.load_run_config(workdir)
     if run_config is None:
