@@ -342,9 +342,7 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
         batch = augment.perturb_proprio(batch, aug_key, proprio_noise)
         # A key of its own, so that the proprio noise draws what it drew without jitter.
         batch = augment.jitter_colors(batch, jax.random.fold_in(aug_key, 1), **jitter)
-        batch = augment.jitter_object_colors(
-            batch, jax.random.fold_in(aug_key, 2), **object_jitter
-        )
+        batch = augment.jitter_object_colors(batch, jax.random.fold_in(aug_key, 2), **object_jitter)
         batch = {k: v for k, v in batch.items() if k != "object_mask"}
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (_, metrics), grads = grad_fn(state.params, batch, key)
