@@ -73,8 +73,10 @@ def default_config() -> ml_collections.ConfigDict:
             extra_paths=(),
             episodes_per_store=0,  # > 0: only the first this many episodes of each store
             val_fraction=0.2,  # of the episodes, held out for the validation loss
-            # Seed of that split; < 0: the run's seed (so a training seed also picks which
-            # episodes are held out), >= 0: this split for every seed.
+            # Seed of that split and of the validation loss's frames and noise; < 0: the
+            # run's seed (a training seed then also picks which episodes are held out, and
+            # val losses of two seeds are two estimators), >= 0: one split and one
+            # validation loss for every training seed, so their val losses compare.
             split_seed=-1,
             cooldown=10,  # keyframe stop cooldown (PPI: 10)
             pad_to=10,  # keyframes per episode after padding
@@ -280,8 +282,9 @@ class TrainState:
 
 
 def split_seed(config) -> int:
-    """The seed of the train / validation split: ``data.split_seed``, or the run's seed
-    where it is negative (or absent, as in the configs of older run directories)."""
+    """The seed of the train / validation split and of the validation loss's frames and
+    noise: ``data.split_seed``, or the run's seed where it is negative (or absent, as in
+    the configs of older run directories)."""
     chosen = int(config.data.get("split_seed", -1))
     return int(config.seed) if chosen < 0 else chosen
 
@@ -569,6 +572,7 @@ def compiled_functions(config, normalizer, mesh: Mesh) -> Compiled:
                                         "ema_power", "ema_max")},
             "normalizer": normalizer.to_dict(),
             "seed": int(config.seed),
+            "split_seed": split_seed(config),
             "devices": [d.id for d in mesh.devices.flat],
         },
         sort_keys=True,
@@ -577,9 +581,9 @@ def compiled_functions(config, normalizer, mesh: Mesh) -> Compiled:
         _COMPILED.move_to_end(key)
         return _COMPILED[key]
     policy = policy_lib.make_policy(config.model, normalizer)
-    root_key = jax.random.PRNGKey(int(config.seed))
-    init_key, train_key, val_key = jax.random.split(root_key, 3)
-    del root_key
+    init_key, train_key, _ = jax.random.split(jax.random.PRNGKey(int(config.seed)), 3)
+    # The validation noise follows the split (by default the run's seed: the same key).
+    _, _, val_key = jax.random.split(jax.random.PRNGKey(split_seed(config)), 3)
     tx = make_optimizer(t)
     replicated = NamedSharding(mesh, PartitionSpec())
     batch_sharding = NamedSharding(mesh, PartitionSpec("data"))
@@ -688,7 +692,7 @@ def train_and_evaluate(
         _truncate_metrics(metrics_path, 0)
     start_step = int(state.step)
     train_step, eval_fn = fns.train_step, fns.eval_metrics
-    val_set = data.val_batches(ds, t.batch_size, t.val_batches, int(config.seed))
+    val_set = data.val_batches(ds, t.batch_size, t.val_batches, split_seed(config))
 
     def put(batch):
         return jax.device_put(batch, batch_sharding)

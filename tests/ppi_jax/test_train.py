@@ -361,6 +361,26 @@ def test_the_trainer_splits_the_store_by_split_seed(tmp_path, monkeypatch):
     assert seen == [2, 5]
 
 
+def test_validation_noise_follows_the_split_seed():
+    cfg = tiny_config("x.zarr")
+    normalizer = policy_lib.default_normalizer(cfg.model)
+    mesh = train.make_mesh()
+
+    def val_key(seed, split_seed):
+        cfg.seed, cfg.data.split_seed = seed, split_seed
+        return np.asarray(
+            jax.random.key_data(train.compiled_functions(cfg, normalizer, mesh).val_key)
+        )
+
+    # By default the run's seed: the key the trainer has always drawn from it.
+    np.testing.assert_array_equal(
+        val_key(3, -1), np.asarray(jax.random.split(jax.random.PRNGKey(3), 3)[2])
+    )
+    # One split seed: one validation noise for every training seed.
+    np.testing.assert_array_equal(val_key(0, 5), val_key(1, 5))
+    assert not np.array_equal(val_key(0, -1), val_key(1, -1))
+
+
 def test_bad_config_fails_before_any_work(tmp_path):
     cfg = tiny_config(str(tmp_path / "missing.zarr"))
     cfg.train.ema_power = 0.0
