@@ -289,6 +289,13 @@ def split_seed(config) -> int:
     return int(config.seed) if chosen < 0 else chosen
 
 
+def validation_key(seed: int) -> jax.Array:
+    """The noise key of the validation loss of split seed ``seed`` (batch i folds in i):
+    the third of ``split(PRNGKey(seed), 3)``, whose first two initialise and train a run of
+    that seed."""
+    return jax.random.split(jax.random.PRNGKey(int(seed)), 3)[2]
+
+
 def learning_rate_schedule(t) -> optax.Schedule:
     """Linear warm-up from 0 to the peak, then cosine decay to ``end_lr_fraction * peak``."""
     return optax.warmup_cosine_decay_schedule(
@@ -582,8 +589,7 @@ def compiled_functions(config, normalizer, mesh: Mesh) -> Compiled:
         return _COMPILED[key]
     policy = policy_lib.make_policy(config.model, normalizer)
     init_key, train_key, _ = jax.random.split(jax.random.PRNGKey(int(config.seed)), 3)
-    # The validation noise follows the split (by default the run's seed: the same key).
-    _, _, val_key = jax.random.split(jax.random.PRNGKey(split_seed(config)), 3)
+    val_key = validation_key(split_seed(config))
     tx = make_optimizer(t)
     replicated = NamedSharding(mesh, PartitionSpec())
     batch_sharding = NamedSharding(mesh, PartitionSpec("data"))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -98,7 +99,14 @@ def _spawn(tmp, name: str, store: str, devices: int = 1, kill_at: int = 0, valid
 
 
 def _finish(proc, timeout: float = 300) -> tuple[int, str]:
-    out, _ = proc.communicate(timeout=timeout)
+    """The run's exit code and log; a run past ``timeout`` is killed, not left running."""
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        pytest.fail(f"training run still running after {timeout} s:\n"
+                    f"{out.decode(errors='replace')[-4000:]}")  # fmt: skip
     return proc.returncode, out.decode(errors="replace")
 
 
@@ -118,9 +126,15 @@ def runs(tmp_path_factory):
     data.write_synthetic_store(store, num_episodes=5, episode_len=16, num_points=48, seed=1)
     reference = _spawn(tmp, "reference", store)
     parallel = _spawn(tmp, "parallel", store, devices=2, validate=False)
-    for name, proc in (("reference", reference), ("parallel", parallel)):
-        code, log = _finish(proc)
-        assert code == 0, f"{name} run failed:\n{log[-4000:]}"
+    try:
+        for name, proc in (("reference", reference), ("parallel", parallel)):
+            code, log = _finish(proc)
+            assert code == 0, f"{name} run failed:\n{log[-4000:]}"
+    finally:
+        for proc in (reference, parallel):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     killed = _spawn(tmp, "resumed", store, kill_at=KILL_AT)
     code, log = _finish(killed)
     assert code == -signal.SIGKILL, f"the run was not killed (rc {code}):\n{log[-4000:]}"
@@ -203,6 +217,32 @@ def test_checkpoints_keep_latest_and_best(runs):
     manager.close()
     for name in ("config.json", "model_config.json", "normalizer.json"):
         assert os.path.exists(runs / "reference" / name)
+
+
+def test_val_loss_tool_reproduces_the_logged_validation_loss(runs, tmp_path):
+    from experiments import val_loss
+
+    _, _, metrics = _load(runs, "reference")
+    logged = [r for r in metrics if r["split"] == "val"][-1]
+    workdirs = [str(runs / "reference"), str(runs / "resumed")]
+    result = val_loss.val_losses(workdirs, split_seed=0, noise_seeds=[0, 1], which="latest")
+    ref, resumed = result["runs"]
+    assert ref["step"] == logged["step"] == NUM_STEPS
+    assert ref["losses"][0]["val_loss"] == pytest.approx(logged["val_loss"], rel=1e-5)
+    # Another noise key is another estimate of the same weights.
+    assert ref["losses"][1]["val_loss"] != pytest.approx(logged["val_loss"], rel=1e-5)
+    # The resumed run ends at the reference's weights: one estimator, one loss.
+    for seed in (0, 1):
+        assert resumed["losses"][seed]["val_loss"] == pytest.approx(
+            ref["losses"][seed]["val_loss"], rel=1e-5
+        )
+    other = tmp_path / "other"
+    shutil.copytree(runs / "reference", other)
+    config = json.loads((other / "config.json").read_text())
+    config["data"]["val_fraction"] = 0.5
+    (other / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="val_fraction"):
+        val_loss.val_losses([workdirs[0], str(other)])
 
 
 def test_changed_config_does_not_resume_silently(runs):
