@@ -129,24 +129,69 @@ def _ran_here(record: dict, here: str) -> bool:
     return record.get("machine") == here and record.get("train_machine") in (here, None)
 
 
-def estimate_cell_s(cell: Cell, records: list[dict], here: str) -> float | None:
-    """Seconds ``cell`` is expected to take: the mean total wall time of the finished
-    cells of its preset label (``records``, e.g. ``list(iter_records(results_dir))``)
-    that ran on this machine (``here``: :func:`machine`) and have its task; failing
-    those, of its label's cells of this machine, then of its task on any machine, then
-    of any; with none, the built-in figure of its preset (None where there is none)."""
-    done = [r for r in records if record_label(r) == cell.label and r.get("status") == "done"]
-    choices = (
-        lambda r: r.get("task") == cell.task and _ran_here(r, here),
-        lambda r: _ran_here(r, here),
-        lambda r: r.get("task") == cell.task,
-        lambda r: True,
-    )
-    for keep in choices:
-        totals = [sum(r["wall_s"].values()) for r in done if keep(r)]
+def _model_preset(preset: str) -> str:
+    """The model preset a (training) preset trains: ``cpu_long`` -> ``cpu``."""
+    from experiments.configs import ppi as ppi_configs
+
+    return ppi_configs.TRAINING_PRESETS.get(preset, preset)
+
+
+def _total_s(record: dict, steps: int | None = None) -> float:
+    """A record's wall seconds, its training phase scaled to ``steps`` training steps."""
+    wall = dict(record["wall_s"])
+    if steps is not None:
+        wall["train"] = wall.get("train", 0.0) * steps / record["train_steps"]
+    return float(sum(wall.values()))
+
+
+def estimate_cell(
+    cell: Cell, records: list[dict], here: str, steps: int | None = None
+) -> tuple[float | None, str]:
+    """Seconds ``cell`` is expected to take, and what the figure comes from.
+
+    In order, the mean total wall time of the finished cells (``records``, e.g.
+    ``list(iter_records(results_dir))``) that ran on this machine (``here``:
+    :func:`machine`) of the cell's preset label and task; of its task and tag with
+    another training preset of the same model (``cpu`` for ``cpu_long``), training
+    time scaled to the cell's ``steps`` (when given); of its label on this machine;
+    of its task and label on any machine; of its label anywhere. With none, the
+    built-in figure of its preset (None where there is none).
+    """
+    done = [r for r in records if r.get("status") == "done"]
+    same_label = [r for r in done if record_label(r) == cell.label]
+    model = _model_preset(cell.preset)
+    kin = [r for r in done if r.get("tag", "") == cell.tag and r.get("train_steps")
+           and _model_preset(r["preset"]) == model]  # fmt: skip
+    choices = [
+        (same_label, lambda r: r.get("task") == cell.task and _ran_here(r, here), None,
+         f"{cell.task} {cell.label} cells here"),
+        (kin, lambda r: r.get("task") == cell.task and _ran_here(r, here), steps,
+         f"{cell.task} {model}-model cells here, scaled to {steps} steps"),
+        (same_label, lambda r: _ran_here(r, here), None, f"{cell.label} cells here"),
+        (same_label, lambda r: r.get("task") == cell.task, None,
+         f"{cell.task} {cell.label} cells of other machines"),
+        (same_label, lambda r: True, None, f"{cell.label} cells of other machines"),
+    ]  # fmt: skip
+    for pool, keep, scale_to, source in choices:
+        if pool is kin and steps is None:
+            continue
+        totals = [_total_s(r, scale_to) for r in pool if keep(r)]
         if totals:
-            return float(sum(totals) / len(totals))
-    return FALLBACK_CELL_S.get(cell.preset)
+            return float(sum(totals) / len(totals)), source
+    fallback = FALLBACK_CELL_S.get(cell.preset)
+    return fallback, "the preset's built-in figure" if fallback is not None else "no cells"
+
+
+def estimate_cell_s(cell: Cell, records: list[dict], here: str, steps: int | None = None):
+    """The seconds of :func:`estimate_cell` alone."""
+    return estimate_cell(cell, records, here, steps)[0]
+
+
+def cell_steps(cell: Cell, episodes: int) -> int | None:
+    """The training steps of ``cell``'s config; None where they follow from the store
+    (``train_epochs``)."""
+    config = cell_config(cell, episodes)
+    return None if config.get("train_epochs", 0) > 0 else int(config.train.num_steps)
 
 
 def iter_records(results_dir: str):
@@ -610,13 +655,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     records, here = list(iter_records(args.results)), machine()
-    seconds_left = [estimate_cell_s(cell, records, here) for cell in left]
+    estimates = [estimate_cell(cell, records, here, cell_steps(cell, args.episodes))
+                 for cell in left]  # fmt: skip
+    seconds_left = [seconds for seconds, _ in estimates]
     total = None if None in seconds_left else sum(seconds_left)
     print(f"{len(cells)} cells, {len(cells) - len(left)} finished, {len(left)} left "
           f"(about {_fmt_s(total)} in all on {here})")  # fmt: skip
     if args.dry_run:
-        for cell, seconds in zip(left, seconds_left, strict=True):
-            print(f"  {cell.name}: about {_fmt_s(seconds)}")
+        for cell, (seconds, source) in zip(left, estimates, strict=True):
+            print(f"  {cell.name}: about {_fmt_s(seconds)} (from {source})")
         return 0
     from absl import logging
 

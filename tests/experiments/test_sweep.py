@@ -6,6 +6,7 @@ import os
 import pytest
 
 from experiments import sweep
+from experiments.configs import ppi as ppi_configs
 from ppi_jax import errors
 
 
@@ -111,6 +112,32 @@ def test_the_estimate_prefers_the_cells_of_this_machine_and_task(tmp_path):
     assert sweep.estimate_cell_s(tagged, records, "this CPU") == sweep.FALLBACK_CELL_S["cpu"]
 
 
+def test_a_longer_preset_is_timed_from_its_model_cells_scaled_by_steps(tmp_path):
+    root = str(tmp_path)
+    short = sweep.Cell("lift_ball", "ppi", "cpu", 0)
+    errors.write_json_atomic(
+        sweep.result_path(root, short),
+        {**short._asdict(), "status": "done", "train_steps": 2400, "machine": "this CPU",
+         "train_machine": "this CPU", "wall_s": {"demos": 60.0, "train": 600.0, "eval": 100.0}},
+    )  # fmt: skip
+    records = list(sweep.iter_records(root))
+    long = short._replace(preset="cpu_long", seed=1)
+    seconds, source = sweep.estimate_cell(long, records, "this CPU", steps=16_000)
+    assert seconds == pytest.approx(60.0 + 600.0 * 16_000 / 2400 + 100.0)
+    assert "scaled to 16000 steps" in source
+    # Without the steps, or on another machine, the short cells are not scaled.
+    assert sweep.estimate_cell_s(long, records, "this CPU") == sweep.FALLBACK_CELL_S.get("cpu_long")
+    assert sweep.estimate_cell(long, records, "a GPU", steps=16_000)[1] == "no cells"
+    # A cell of the label itself comes first.
+    assert sweep.estimate_cell(short._replace(seed=1), records, "this CPU", 2400) == (
+        pytest.approx(760.0),
+        "lift_ball cpu cells here",
+    )
+    # The preset's steps come from its config.
+    assert sweep.cell_steps(long, 200) == ppi_configs.CPU_LONG_STEPS
+    assert sweep.cell_steps(short, 200) == 2400
+
+
 def test_dry_run_lists_the_cells_left(tmp_path, capsys):
     root = str(tmp_path)
     _write(root, sweep.Cell("lift_ball", "ppi", "cpu", 0), "done", wall=900.0)
@@ -118,7 +145,7 @@ def test_dry_run_lists_the_cells_left(tmp_path, capsys):
     assert sweep.main(argv) == 0
     out = capsys.readouterr().out
     assert f"2 cells, 1 finished, 1 left (about 15m00s in all on {sweep.machine()})" in out
-    assert "cpu/push_box/ppi/seed0: about 15m00s" in out
+    assert "cpu/push_box/ppi/seed0: about 15m00s (from cpu cells here)" in out
     assert "lift_ball/ppi" not in out.split("\n", 1)[1]
 
 
