@@ -84,9 +84,7 @@ def open_loop_errors(workdir: str, *, frames: int = 64, seed: int = 0, batch_siz
     from ppi_jax import data, train
     from ppi_jax import policy as policy_lib
 
-    run_config = bridge.load_run_config(workdir)
-    if run_config is None:
-        raise errors.RunDirError(f"{workdir} has no config.json: not a training run")
+    run_config = bridge.require_run_config(workdir)
     policy, params = policy_lib.load_policy(workdir, which=which, ema=True)
     ds = data.load_dataset(run_config.data.path, policy.config, run_config.data,
                            train.split_seed(run_config))  # fmt: skip

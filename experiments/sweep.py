@@ -162,19 +162,22 @@ def estimate_cell(
     model = _model_preset(cell.preset)
     kin = [r for r in done if r.get("tag", "") == cell.tag and r.get("train_steps")
            and _model_preset(r["preset"]) == model]  # fmt: skip
+
+    def task_here(r):
+        return r.get("task") == cell.task and _ran_here(r, here)
+
+    scaled = [] if steps is None else [
+        (kin, task_here, steps, f"{cell.task} {model}-model cells here, scaled to {steps} steps")
+    ]  # fmt: skip
     choices = [
-        (same_label, lambda r: r.get("task") == cell.task and _ran_here(r, here), None,
-         f"{cell.task} {cell.label} cells here"),
-        (kin, lambda r: r.get("task") == cell.task and _ran_here(r, here), steps,
-         f"{cell.task} {model}-model cells here, scaled to {steps} steps"),
+        (same_label, task_here, None, f"{cell.task} {cell.label} cells here"),
+        *scaled,
         (same_label, lambda r: _ran_here(r, here), None, f"{cell.label} cells here"),
         (same_label, lambda r: r.get("task") == cell.task, None,
          f"{cell.task} {cell.label} cells of other machines"),
         (same_label, lambda r: True, None, f"{cell.label} cells of other machines"),
     ]  # fmt: skip
     for pool, keep, scale_to, source in choices:
-        if pool is kin and steps is None:
-            continue
         totals = [_total_s(r, scale_to) for r in pool if keep(r)]
         if totals:
             return float(sum(totals) / len(totals)), source

@@ -36,15 +36,6 @@ def data_settings(run_config) -> dict:
     return {k: (list(d[k]) if isinstance(d.get(k), tuple | list) else d.get(k)) for k in DATA_KEYS}
 
 
-def run_config_of(workdir: str):
-    from experiments import bridge
-
-    config = bridge.load_run_config(workdir)
-    if config is None:
-        raise errors.RunDirError(f"{workdir} has no config.json: not a training run")
-    return config
-
-
 def val_losses(workdirs: list[str], *, split_seed: int = 0, noise_seeds=(0,),
                batches: int | None = None, which: str = "best") -> dict:  # fmt: skip
     """``{"split_seed", "batches", "batch_size", "runs": [{workdir, seed, split_seed,
@@ -52,10 +43,11 @@ def val_losses(workdirs: list[str], *, split_seed: int = 0, noise_seeds=(0,),
     (``val_loss``, ``val_pointflow``, ...)."""
     import jax
 
-    from ppi_jax import checkpoint, data, train
+    from experiments import bridge
+    from ppi_jax import data, train
     from ppi_jax import policy as policy_lib
 
-    configs = [run_config_of(w) for w in workdirs]
+    configs = [bridge.require_run_config(w) for w in workdirs]
     first = data_settings(configs[0])
     for workdir, config in zip(workdirs[1:], configs[1:], strict=True):
         if data_settings(config) != first:
@@ -66,18 +58,15 @@ def val_losses(workdirs: list[str], *, split_seed: int = 0, noise_seeds=(0,),
             )
     batch_size = int(configs[0].train.batch_size)
     count = int(configs[0].train.val_batches if batches is None else batches)
-    policy, _ = policy_lib.load_policy(workdirs[0], which=which, ema=True)
-    ds = data.load_dataset(configs[0].data.path, policy.config, configs[0].data, split_seed)
+    model_config, _ = policy_lib.load_policy_spec(workdirs[0])
+    ds = data.load_dataset(configs[0].data.path, model_config, configs[0].data, split_seed)
     val_set = data.val_batches(ds, batch_size, count, split_seed)
     if not val_set:
         raise errors.ConfigError(f"{configs[0].data.path}: no validation frames to score")
     out = {"split_seed": split_seed, "batches": len(val_set), "batch_size": batch_size,
            "runs": []}  # fmt: skip
     for workdir, config in zip(workdirs, configs, strict=True):
-        policy, params = policy_lib.load_policy(workdir, which=which, ema=True)
-        manager = checkpoint.make_manager(workdir, read_only=True)
-        step = checkpoint.resolve_step(manager, which)
-        manager.close()
+        policy, params, step = policy_lib.load_policy_at(workdir, which=which, ema=True)
         eval_fn = jax.jit(lambda p, b, k, policy=policy: policy.loss(p, b, k)[1])
         losses = {
             int(s): train.validation_loss(

@@ -455,6 +455,12 @@ def load_policy_spec(directory: str):
 
 
 def load_policy(workdir: str, which: str | int = "best", ema: bool = True):
+    """:func:`load_policy_at` without the step: ``(policy, params)``."""
+    policy, params, _ = load_policy_at(workdir, which, ema)
+    return policy, params
+
+
+def load_policy_at(workdir: str, which: str | int = "best", ema: bool = True):
     """Rebuilds a ready-to-sample policy from a training run directory alone.
 
     Reads ``model_config.json`` and ``normalizer.json`` (``save_policy_spec``)
@@ -467,7 +473,8 @@ def load_policy(workdir: str, which: str | int = "best", ema: bool = True):
         closed-loop success, when the trainer evaluated it), ``"latest"`` or a step.
       ema: the EMA weights (what is deployed) or the raw ones.
     Returns:
-      (policy, params): ``policy.sample(params, obs, key)`` is ready to call.
+      (policy, params, step): ``policy.sample(params, obs, key)`` is ready to call;
+      ``step`` is the checkpoint step the weights came from.
     A ``which`` step that does not restore (a damaged checkpoint) gives way to the
     newest step that does, with a warning naming it (``checkpoint.restore_params``).
     """
@@ -481,5 +488,5 @@ def load_policy(workdir: str, which: str | int = "best", ema: bool = True):
     abstract = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract
     )
-    params, _ = checkpoint.restore_params(workdir, abstract, which=which, ema=ema)
-    return policy, params
+    params, step = checkpoint.restore_params(workdir, abstract, which=which, ema=ema)
+    return policy, params, int(step)

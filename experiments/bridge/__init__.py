@@ -32,6 +32,7 @@ from experiments.bridge.harness import (
     load_run_config,
     make_env,
     ppi_policy,
+    require_run_config,
     rollout_policy,
     score_episodes,
 )
@@ -56,6 +57,7 @@ __all__ = [
     "load_run_config",
     "make_env",
     "ppi_policy",
+    "require_run_config",
     "rollout_policy",
     "recording_step_log",
     "score_episodes",

@@ -58,6 +58,16 @@ def load_run_config(workdir: str):
     return ml_collections.ConfigDict(errors.read_json(path, "the run's config"))
 
 
+def require_run_config(workdir: str):
+    """:func:`load_run_config`, raising ``errors.RunDirError`` when there is none."""
+    from ppi_jax import errors
+
+    config = load_run_config(workdir)
+    if config is None:
+        raise errors.RunDirError(f"{workdir} has no config.json: not a training run")
+    return config
+
+
 def default_batch_size(num_episodes: int) -> int:
     """Episodes per batch when none is given: the fewest batches of <= MAX_EVAL_BATCH,
     evenly filled (64 -> one batch of 64, 200 -> four of 50), so no batch is mostly
