@@ -124,9 +124,19 @@ def cells_left(cells: list[Cell], results_dir: str, retry_failed: bool = False) 
     return left
 
 
+def _same_machine(recorded: str | None, here: str) -> bool:
+    """Whether a record's machine string names the machine ``here``; a CPU recorded
+    without its vector extension (records older than :func:`cpu_name`'s) counts as any
+    of its model and cores."""
+    return recorded in (here, re.sub(r" \((AVX-512|AVX2)\),", ",", here))
+
+
 def _ran_here(record: dict, here: str) -> bool:
     """Whether a results record was trained and evaluated on the machine ``here``."""
-    return record.get("machine") == here and record.get("train_machine") in (here, None)
+    trained = record.get("train_machine")
+    return _same_machine(record.get("machine"), here) and (
+        trained is None or _same_machine(trained, here)
+    )
 
 
 def _model_preset(preset: str) -> str:
@@ -231,21 +241,39 @@ def config_hash(config) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
+def cpu_name(cpuinfo: str, cores: int, fallback: str = "cpu") -> str:
+    """``/proc/cpuinfo``'s text -> ``"MODEL (EXTENSION), N cores"``.
+
+    The widest vector extension (AVX-512 or AVX2) is named because it decides the CPU's
+    speed here as much as the model does: two 2-core machines that both call themselves
+    "AMD EPYC" train at about 150 and 200-270 samples/s, with AVX2 and AVX-512.
+    """
+    model, flags = fallback, set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and model == fallback:
+            model = value.strip()
+        elif key.strip() == "flags" and not flags:
+            flags = set(value.split())
+    extension = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else ""
+    return f"{model} ({extension}), {cores} cores" if extension else f"{model}, {cores} cores"
+
+
 def machine() -> str:
-    """The accelerator JAX computes on: the GPU's name, or the CPU model and cores."""
+    """The accelerator JAX computes on: the GPU's name, or the CPU model, its widest vector
+    extension and its cores (:func:`cpu_name`)."""
     import jax
 
     device = jax.devices()[0]
     if device.platform != "cpu":
         return f"{device.device_kind} x{jax.device_count()}"
-    model = platform.processor() or platform.machine()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     try:
         with open("/proc/cpuinfo") as f:
-            model = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"{model}, {cores} cores"
+            cpuinfo = f.read()
+    except OSError:
+        cpuinfo = ""
+    return cpu_name(cpuinfo, cores, fallback=platform.processor() or platform.machine())
 
 
 # Code whose changes can change a cell's numbers.

@@ -357,3 +357,31 @@ def test_code_digest_ignores_commits_outside_the_code(tmp_path):
     assert commit_file("results/cpu/x.json", "{}") == first
     assert commit_file("experiments/sweep.py", "x = 1") != first
     assert sweep.code_digest(str(tmp_path / "nowhere"), "HEAD") is None
+
+
+_CPUINFO = """processor\t: 0
+vendor_id\t: AuthenticAMD
+model name\t: AMD EPYC
+flags\t\t: fpu sse2 avx avx2 fma {extra}
+processor\t: 1
+model name\t: AMD EPYC
+flags\t\t: fpu sse2 avx avx2 fma {extra}
+"""
+
+
+def test_the_cpu_name_tells_avx2_from_avx512_machines():
+    assert sweep.cpu_name(_CPUINFO.format(extra="avx512f avx512bw"), 2) == (
+        "AMD EPYC (AVX-512), 2 cores"
+    )
+    assert sweep.cpu_name(_CPUINFO.format(extra=""), 2) == "AMD EPYC (AVX2), 2 cores"
+    # No vector flags (another architecture), no model name: the fallback, no extension.
+    assert sweep.cpu_name("processor\t: 0\n", 4, fallback="aarch64") == "aarch64, 4 cores"
+
+
+def test_a_record_without_the_vector_extension_counts_as_either_kind_of_its_cpu():
+    here = "AMD EPYC (AVX-512), 2 cores"
+    assert sweep._ran_here({"machine": "AMD EPYC, 2 cores"}, here)
+    assert sweep._ran_here({"machine": here, "train_machine": here}, here)
+    assert not sweep._ran_here({"machine": "AMD EPYC (AVX2), 2 cores"}, here)
+    assert not sweep._ran_here({"machine": "AMD EPYC, 4 cores"}, here)
+    assert not sweep._ran_here({"machine": here, "train_machine": "NVIDIA H200 x1"}, here)
