@@ -161,6 +161,27 @@ def success(config, si, data, info, touch) -> jax.Array:
     return lifted & held & level
 
 
+MILESTONE_NAMES = ("left_grasps", "right_grasps", "tray_lifted", "item_lifted", "level")
+
+
+def milestones(config, si, data, info, touch) -> jax.Array:
+    """(5,) bool milestones (MILESTONE_NAMES): the left hand (arm 0) holds the tray; the right
+    hand holds it; the tray's bottom is ``lift_height`` above the table; the item's bottom is
+    too (it stayed on the tray); the lifted tray is level. The success adds: all at once."""
+    del si, data
+    tray, item = info["object_pose"][0], info["object_pose"][1]
+    tray_lifted = tray[2] - scene.TABLE_TOP_Z >= config.lift_height
+    item_lifted = item[2] - config.item_half - scene.TABLE_TOP_Z >= config.lift_height
+    level = quaternions.z_axis_xyzw(tray[3:7])[2] >= jnp.cos(config.max_tilt)
+    return jnp.stack([
+        common.holds(info, touch, 0, 0),
+        common.holds(info, touch, 1, 0),
+        tray_lifted,
+        item_lifted,
+        tray_lifted & level,
+    ])  # fmt: skip
+
+
 def expert(config, si, state) -> jax.Array:
     tray = state.info["object_pose"][0]
     x, y, z, w = tray[3:7]
@@ -196,5 +217,7 @@ TASK = base.TaskDef(
     success=success,
     expert=expert,
     tracked_object=0,
+    milestone_names=MILESTONE_NAMES,
+    milestones=milestones,
     size_keys=("plate_half", "inner_half_y", "rim_height", "handle_y", "handle_half", "handle_z"),
 )

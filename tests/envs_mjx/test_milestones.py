@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx import scene
-from envs_mjx.tasks import handover_item_easy, put_item_in_drawer, sweep_to_dustpan
+from envs_mjx.tasks import handover_item_easy, lift_tray, put_item_in_drawer, sweep_to_dustpan
 
 IDENTITY = (0.0, 0.0, 0.0, 1.0)
 
@@ -105,3 +105,29 @@ def test_drawer_milestones_read_the_named_drawer():
     assert flags(4, [0.0, half - 0.01, 0.0], pinch=[(1, 2)]) == [True, False, False, False]
     lifted = on_table + 0.06
     assert flags(2, [0.0, 0.0, half], cube_z=lifted, welds=[(0, 0)]) == [False, True, True, True]
+
+
+def test_lift_tray_milestones_follow_each_hand_the_heights_and_the_tilt():
+    c = lift_tray.default_config()
+    table, lift = scene.TABLE_TOP_Z, c.lift_height
+    item_on_plate = 2 * c.plate_half[2] + c.item_half  # item centre above the tray frame
+    tilted = (float(np.sin(0.2)), 0.0, 0.0, float(np.cos(0.2)))  # 0.4 rad about x
+
+    def flags(tray_z, item_z, quat=IDENTITY, welds=(), pinch=()):
+        info = {
+            "object_pose": jnp.asarray([[0.5, 0.0, tray_z, *quat], [0.5, 0.0, item_z, *IDENTITY]]),
+            "grasp": _grasp(2, welds),
+        }
+        return np.asarray(lift_tray.milestones(c, None, None, info, _touch(2, pinch))).tolist()
+
+    assert flags(table, table + item_on_plate) == [False] * 5
+    assert flags(table, table + item_on_plate, pinch=[(1, 0)]) == [False, True, False, False, False]
+    up = table + lift + 0.01
+    both = [(0, 0), (1, 0)]
+    assert flags(up, up + item_on_plate, welds=both) == [True] * 5
+    # the item slid off onto the table: the tray is up, the item is not
+    assert flags(up, table + c.item_half, welds=both) == [True, True, True, False, True]
+    # lifted but tilted past max_tilt (0.4 rad > 0.17)
+    assert flags(up, up + item_on_plate, tilted, welds=both) == [True, True, True, True, False]
+    # a hair under lift_height is not lifted
+    assert flags(table + lift - 1e-3, up, welds=both)[2] is False
