@@ -3,13 +3,17 @@
 # the GPU mostly idle at batch 32), the results brought back under $OUT:
 #   run(command="PPI_JAX_COMMIT=$(git rev-parse HEAD) bash benchmarks/scripts/gpu_sweep.sh \
 #       cpu lift_ball:keyframe lift_ball:continuous push_box", carry=[".whl"], timeout_s=590)
-# Arguments: the preset, then one process each: TASK (the variants of SWEEP_ARGS) or
-# TASK:VARIANT. The stores of all tasks are made first, one process per task, so that the
-# processes of one task then share theirs. SWEEP_ARGS adds sweep flags (default "--variants
-# ppi --seeds 0 --episodes 200"); SWEEP_TIMEOUT (default 560 s) bounds the whole script.
-# $OUT/results.tgz holds results/<preset>/<task>/<variant>/seed<k>.json (extract it at the
-# repository root); RETURN_RUNS=1 adds $OUT/runs.tgz (run directories, no stores) so that a
-# cell cut in its evaluation can be evaluated elsewhere. $OUT/sweep.log: every process's log.
+# Arguments: the preset, then one process each: TASK[:VARIANT][@SEED] (without VARIANT the
+# variants of SWEEP_ARGS; without SEED its seeds), e.g. push_box@0 lift_ball@1
+# lift_ball:keyframe@2. The stores of all tasks are made first, one process per task, so that
+# the processes of one task then share theirs. SWEEP_ARGS adds sweep flags (default
+# "--variants ppi --seeds 0 --episodes 200"); SWEEP_TIMEOUT (default 560 s) bounds the whole
+# script. $OUT/results.tgz holds results/<preset>/<task>/<variant>/seed<k>.json (extract it
+# at the repository root); RETURN_RUNS=1 adds $OUT/runs.tgz, the run directories (no stores)
+# of the cells without a results file, so that a cell cut in its evaluation can be evaluated
+# elsewhere (its training cannot resume elsewhere: a store made on another machine differs
+# by a few frames, and the sweep refuses it). $OUT/sweep.log: every process's log. The four
+# files stay within what a call brings back (8 files): run one script per call.
 # SWEEP_DIR (default /tmp/ppi_sweep) holds the runs and results: a second call on the same
 # warm machine resumes the cells that a first call's timeout cut.
 set -u
@@ -34,22 +38,28 @@ sweep() {  # sweep LOGNAME FLAGS...: one sweep process until the deadline, its l
     "$@" --results "$dir/results" --runs "$dir/runs" 2>&1 | grep --line-buffered -v \
     "Failed to import" | tr "\r" "\n" > "$dir/logs/$name.log"
 }
-tasks=$(for spec in "$@"; do echo "${spec%%:*}"; done | sort -u)
+tasks=$(for spec in "$@"; do spec=${spec%%@*}; echo "${spec%%:*}"; done | sort -u)
 for task in $tasks; do sweep "$task.demos" --tasks "$task" --demos_only & done
 wait
 echo "stores ready after $(( $(date +%s) - start )) s"
 for spec in "$@"; do
+  flags=() name=${spec/:/.}; name=${name/@/.seed}
+  if [ "$spec" != "${spec%@*}" ]; then flags+=(--seeds "${spec##*@}"); spec=${spec%@*}; fi
   task=${spec%%:*}
-  if [ "$spec" = "$task" ]; then sweep "$task" --tasks "$task" &
-  else sweep "$task.${spec#*:}" --tasks "$task" --variants "${spec#*:}" &
-  fi
+  [ "$spec" = "$task" ] || flags+=(--variants "${spec#*:}")
+  sweep "$name" --tasks "$task" "${flags[@]}" &
 done
 wait
 echo "cells ended after $(( $(date +%s) - start )) s"
 for f in "$dir"/logs/*.log; do echo "=== $(basename "$f" .log)"; cat "$f"; done > "$OUT/sweep.log"
 tar czf "$OUT/results.tgz" -C "$dir" results 2>/dev/null
-[ "${RETURN_RUNS:-0}" = 1 ] && tar czf "$OUT/runs.tgz" -C "$dir" --exclude=jax_cache \
-  --exclude='*.zarr' runs
+if [ "${RETURN_RUNS:-0}" = 1 ]; then  # runs/<label>/<task>/<variant>/seed<k> of unfinished cells
+  (cd "$dir" && for run in runs/*/*/*/seed*; do
+     [ -d "$run" ] && [ ! -f "results/${run#runs/}.json" ] && echo "$run"
+   done) > "$dir/unfinished.txt"
+  [ -s "$dir/unfinished.txt" ] && tar czf "$OUT/runs.tgz" -C "$dir" --exclude='*.zarr' \
+    -T "$dir/unfinished.txt"
+fi
 for f in "$dir"/logs/*.log; do
   echo "=== $(basename "$f" .log)"; grep -v "it/s\|s/it" "$f" | tail -n 4
 done
