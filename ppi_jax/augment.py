@@ -16,7 +16,8 @@ training point was; training on jittered colours makes neither new.
 ``jitter_object_colors``: the same hue rotation and brightness on the tracked object's
 points only (the batch's ``object_mask``). Jittering every colour also hides what tells the
 hands and the table from the object; recolouring the object alone leaves those cues and
-teaches that the object is the object whatever its colour.
+teaches that the object is the object whatever its colour. Recolouring only a fraction
+of the samples (``fraction``) keeps the object's own colour in the rest.
 """
 
 from __future__ import annotations
@@ -106,13 +107,16 @@ def jitter_colors(
 
 def jitter_object_colors(
     batch: dict, key: jax.Array, max_hue: float = 0.0, brightness: tuple[float, float] = (1.0, 1.0),
+    fraction: float = 1.0,
 ) -> dict:  # fmt: skip
     """``batch`` with its tracked object's point colours changed per sample.
 
     Per sample: a hue rotation by U(-max_hue, max_hue) rad (:func:`hue_rotation`) and a
     brightness factor U(*brightness) (which may exceed 1), applied to the points where
     ``batch["object_mask"]`` is set, then clipped to [0, 1]; every other point keeps its
-    colour exactly. The defaults return ``batch`` itself.
+    colour exactly. With ``fraction`` < 1 each sample is recoloured with that probability
+    and otherwise kept as it is, so the object's own colour stays among the training
+    inputs. The defaults return ``batch`` itself.
 
     Args:
       batch: training batch with ``features`` (B, N, 3) colours in [0, 1] and
@@ -120,13 +124,17 @@ def jitter_object_colors(
       key: PRNG key.
       max_hue: largest hue rotation (rad), >= 0.
       brightness: (lo, hi) range of the factor, 0 < lo <= hi.
+      fraction: the share of samples recoloured, in [0, 1]; 1 draws exactly what it
+        drew before the knob existed (the same keys), 0 returns ``batch`` itself.
     """
     lo, hi = float(brightness[0]), float(brightness[1])
     if not 0.0 < lo <= hi:
         raise ValueError(f"object brightness range must satisfy 0 < lo <= hi, got {brightness}")
     if max_hue < 0:
         raise ValueError(f"object max_hue must be >= 0, got {max_hue}")
-    if lo == hi == 1.0 and max_hue == 0:
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"object jitter fraction must be in [0, 1], got {fraction}")
+    if (lo == hi == 1.0 and max_hue == 0) or fraction == 0:
         return batch
     if "object_mask" not in batch:
         raise ValueError(
@@ -141,4 +149,7 @@ def jitter_object_colors(
         )
     hue_key, light_key = jax.random.split(key)
     turned = jnp.clip(_turn_and_light(colors, hue_key, light_key, max_hue, lo, hi), 0.0, 1.0)
+    if fraction < 1.0:  # a key of its own, so the angles and factors are the ones above
+        chosen = jax.random.bernoulli(jax.random.fold_in(key, 1), fraction, mask.shape[:1])
+        mask = mask & chosen[:, None]
     return {**batch, "features": jnp.where(mask[..., None], turned, colors)}

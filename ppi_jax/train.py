@@ -129,6 +129,8 @@ def default_config() -> ml_collections.ConfigDict:
             object_max_hue=0.0,
             object_brightness_min=1.0,
             object_brightness_max=1.0,
+            # The share of samples whose object is recoloured (the rest keep its colour).
+            object_jitter_fraction=1.0,
             progress=True,  # tqdm bar
             async_checkpoint=True,
         )
@@ -257,6 +259,7 @@ def validate_config(config, num_devices: int | None = None) -> None:
     _number(t.object_max_hue, "train.object_max_hue", lo=0.0)
     _number(t.object_brightness_min, "train.object_brightness_min", lo=1e-3)
     _number(t.object_brightness_max, "train.object_brightness_max", lo=1e-3)
+    _number(t.object_jitter_fraction, "train.object_jitter_fraction", lo=0.0, hi=1.0)
     if t.object_brightness_min > t.object_brightness_max:
         raise errors.ConfigError(
             f"config.train.object_brightness_min={t.object_brightness_min} must be <= "
@@ -344,7 +347,8 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
     jitter = dict(brightness=(float(t.color_brightness_min), 1.0),
                   max_hue=float(t.color_max_hue), point_std=float(t.color_point_std))  # fmt: skip
     object_jitter = dict(max_hue=float(t.object_max_hue), brightness=(
-        float(t.object_brightness_min), float(t.object_brightness_max)))  # fmt: skip
+        float(t.object_brightness_min), float(t.object_brightness_max)),
+        fraction=float(t.object_jitter_fraction))  # fmt: skip
 
     def step(state: TrainState, batch: dict):
         key = jax.random.fold_in(train_key, state.step)

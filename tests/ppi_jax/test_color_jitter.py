@@ -169,3 +169,39 @@ def test_train_step_jitters_the_object_and_keeps_the_mask_from_the_loss():
     f, f0 = np.asarray(seen["features"]), np.asarray(batch["features"])
     np.testing.assert_array_equal(f[~m], f0[~m])
     assert not np.allclose(f[m], f0[m])
+
+
+def test_an_object_jitter_fraction_recolours_whole_samples_with_the_same_draws():
+    batch = _object_batch(b=400, n=16)
+    key = jax.random.PRNGKey(5)
+    full = np.asarray(augment.jitter_object_colors(batch, key, max_hue=2.0)["features"])
+    half = np.asarray(
+        augment.jitter_object_colors(batch, key, max_hue=2.0, fraction=0.5)["features"]
+    )
+    f0, m = np.asarray(batch["features"]), np.asarray(batch["object_mask"])
+    has_object = m.any(-1)
+    kept = np.all(half == f0, axis=(1, 2))
+    recoloured = np.all(half == full, axis=(1, 2))
+    # Every sample is either untouched or recoloured exactly as with fraction 1 (same keys).
+    assert np.all(kept | recoloured)
+    share = (has_object & ~kept).sum() / has_object.sum()
+    assert 0.42 < share < 0.58, share  # 400 samples: a binomial(400, 0.5) share
+    # fraction 1 uses the key as the recolouring did before the knob: split into the hue's
+    # and the light's keys, nothing drawn for the choice.
+    hue_key, light_key = jax.random.split(key)
+    turned = augment._turn_and_light(batch["features"], hue_key, light_key, 2.0, 1.0, 1.0)
+    expected = np.where(m[..., None], np.clip(np.asarray(turned), 0.0, 1.0), f0)
+    np.testing.assert_array_equal(full, expected)
+    assert augment.jitter_object_colors(batch, key, max_hue=2.0, fraction=0.0) is batch
+    with pytest.raises(ValueError, match="fraction"):
+        augment.jitter_object_colors(batch, key, max_hue=2.0, fraction=1.5)
+
+
+def test_trainer_refuses_an_object_jitter_fraction_outside_0_1():
+    from ppi_jax import errors, train
+
+    config = train.default_config()
+    config.data.path = "demos.zarr"
+    config.train.object_jitter_fraction = 1.2
+    with pytest.raises(errors.ConfigError, match="object_jitter_fraction"):
+        train.validate_config(config)
