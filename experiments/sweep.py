@@ -164,11 +164,13 @@ def estimate_cell(
     :func:`machine`) of the cell's preset label and task; of its task and tag with
     another training preset of the same model (``cpu`` for ``cpu_long``), training
     time scaled to the cell's ``steps`` (when given); of its label on this machine;
+    of its task and preset with any tag on this machine (a new tag's first cell);
     of its task and label on any machine; of its label anywhere. With none, the
     built-in figure of its preset (None where there is none).
     """
     done = [r for r in records if r.get("status") == "done"]
     same_label = [r for r in done if record_label(r) == cell.label]
+    same_preset = [r for r in done if r.get("preset") == cell.preset]
     model = _model_preset(cell.preset)
     kin = [r for r in done if r.get("tag", "") == cell.tag and r.get("train_steps")
            and _model_preset(r["preset"]) == model]  # fmt: skip
@@ -183,6 +185,7 @@ def estimate_cell(
         (same_label, task_here, None, f"{cell.task} {cell.label} cells here"),
         *scaled,
         (same_label, lambda r: _ran_here(r, here), None, f"{cell.label} cells here"),
+        (same_preset, task_here, None, f"{cell.task} {cell.preset} cells here of other tags"),
         (same_label, lambda r: r.get("task") == cell.task, None,
          f"{cell.task} {cell.label} cells of other machines"),
         (same_label, lambda r: True, None, f"{cell.label} cells of other machines"),

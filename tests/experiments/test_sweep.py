@@ -107,9 +107,18 @@ def test_the_estimate_prefers_the_cells_of_this_machine_and_task(tmp_path):
     errors.write_json_atomic(path, {**sweep.read_record(path), "train_machine": "a GPU"})
     records = list(sweep.iter_records(root))
     assert sweep.estimate_cell_s(cell, records, "this CPU") == pytest.approx(500.0)
-    # A tag's cells are timed from the tag's own.
+    # A tag's cells are timed from the tag's own; a new tag's first cell from the task's
+    # cells of the preset here, whatever their tag, and elsewhere from nothing.
     tagged = cell._replace(tag="x", overrides=(("train.num_steps", 10),))
-    assert sweep.estimate_cell_s(tagged, records, "this CPU") == sweep.FALLBACK_CELL_S["cpu"]
+    assert sweep.estimate_cell(tagged, records, "this CPU") == (
+        pytest.approx(500.0),
+        "push_box cpu cells here of other tags",
+    )
+    assert sweep.estimate_cell_s(tagged, records, "a third") == sweep.FALLBACK_CELL_S["cpu"]
+    _write(root, tagged, "done", wall=40.0, machine="a third")
+    records = list(sweep.iter_records(root))
+    assert sweep.estimate_cell_s(tagged, records, "this CPU") == pytest.approx(500.0)
+    assert sweep.estimate_cell_s(tagged._replace(seed=4), records, "a third") == 40.0
 
 
 def test_a_longer_preset_is_timed_from_its_model_cells_scaled_by_steps(tmp_path):
