@@ -148,26 +148,14 @@ def init(key: jax.Array, config: ml_collections.ConfigDict):
     return qpos, {}
 
 
-def success(config, si, data, info, touch) -> jax.Array:
-    del si, data
-    tray, item = info["object_pose"][0], info["object_pose"][1]
-    tray_bottom = tray[2]  # the tray frame is on the plate's bottom face
-    item_bottom = item[2] - config.item_half
-    lifted = (tray_bottom - scene.TABLE_TOP_Z >= config.lift_height) & (
-        item_bottom - scene.TABLE_TOP_Z >= config.lift_height
-    )
-    held = common.holds(info, touch, 0, 0) & common.holds(info, touch, 1, 0)
-    level = quaternions.z_axis_xyzw(tray[3:7])[2] >= jnp.cos(config.max_tilt)
-    return lifted & held & level
-
-
 MILESTONE_NAMES = ("left_grasps", "right_grasps", "tray_lifted", "item_lifted", "level")
 
 
 def milestones(config, si, data, info, touch) -> jax.Array:
     """(5,) bool milestones (MILESTONE_NAMES): the left hand (arm 0) holds the tray; the right
-    hand holds it; the tray's bottom is ``lift_height`` above the table; the item's bottom is
-    too (it stayed on the tray); the lifted tray is level. The success adds: all at once."""
+    hand holds it; the tray's bottom (its frame is on the plate's bottom face) is
+    ``lift_height`` above the table; the item's bottom is too (it stayed on the tray); the
+    lifted tray is level. :func:`success` is all of them at once."""
     del si, data
     tray, item = info["object_pose"][0], info["object_pose"][1]
     tray_lifted = tray[2] - scene.TABLE_TOP_Z >= config.lift_height
@@ -180,6 +168,12 @@ def milestones(config, si, data, info, touch) -> jax.Array:
         item_lifted,
         tray_lifted & level,
     ])  # fmt: skip
+
+
+def success(config, si, data, info, touch) -> jax.Array:
+    """() bool: every milestone at once (both hands hold the tray, tray and item lifted,
+    the tray level)."""
+    return jnp.all(milestones(config, si, data, info, touch))
 
 
 def expert(config, si, state) -> jax.Array:

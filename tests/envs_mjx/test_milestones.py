@@ -118,7 +118,10 @@ def test_lift_tray_milestones_follow_each_hand_the_heights_and_the_tilt():
             "object_pose": jnp.asarray([[0.5, 0.0, tray_z, *quat], [0.5, 0.0, item_z, *IDENTITY]]),
             "grasp": _grasp(2, welds),
         }
-        return np.asarray(lift_tray.milestones(c, None, None, info, _touch(2, pinch))).tolist()
+        out = np.asarray(lift_tray.milestones(c, None, None, info, _touch(2, pinch))).tolist()
+        solved = bool(lift_tray.success(c, None, None, info, _touch(2, pinch)))
+        assert solved == all(out)  # the success is every milestone at once
+        return out
 
     assert flags(table, table + item_on_plate) == [False] * 5
     assert flags(table, table + item_on_plate, pinch=[(1, 0)]) == [False, True, False, False, False]
