@@ -42,6 +42,10 @@ VARIANT_ORDER = ("ppi", "continuous_on_pointflow", "continuous_on_keypose", "key
 # of the default scene's success each should keep.
 SCENE_ORDER = ("unseen_color", "unseen_size", "lighting_dark", "lighting_flicker",
                "distractors_few", "distractors_many")  # fmt: skip
+# The default scene evaluated at the scenes' seed (experiments.sweep.SCENE_REFERENCE).
+REFERENCE = "default"
+GENERALISATION_COLUMNS = ("task", "preset", "seeds", "episodes", "default",
+                          "default, same resets", *SCENE_ORDER)  # fmt: skip
 SCENE_TARGET = {name: 0.75 if name == "unseen_size" else 0.9 for name in SCENE_ORDER}
 # Two-sided 95 % quantiles of Student's t for 1..10 degrees of freedom.
 T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
@@ -440,24 +444,31 @@ def generalisation(records) -> str:
         return ""
     visual, size = SCENE_TARGET["unseen_color"], SCENE_TARGET["unseen_size"]
     lines = [
-        "Generalisation: success % of full PPI on each scene of `envs_mjx.variants` (its own "
-        "evaluation seed) and, in parentheses, its share of the default scene's success "
+        "Generalisation: success % of full PPI on each scene of `envs_mjx.variants` and, in "
+        "parentheses, its share of the default scene's success "
         f"(the aim: >= {100 * visual:.0f} % on the visual scenes, >= {100 * size:.0f} % on "
-        "`unseen_size`).",
+        "`unseen_size`). The scenes share one evaluation seed, apart from the cell's own "
+        "(`default`); `default, same resets` is the default scene at the scenes' seed, the "
+        "same initial states as theirs, and where a row has it the shares are of it "
+        "(otherwise, marked *, of `default`).",
         "",
-        "| task | preset | seeds | episodes | default | " + " | ".join(SCENE_ORDER) + " |",
-        "|" + "---|" * (5 + len(SCENE_ORDER)),
+        "| " + " | ".join(GENERALISATION_COLUMNS) + " |",
+        "|" + "---|" * len(GENERALISATION_COLUMNS),
     ]
     for (task, label), recs in cells_by_key:
         default = sum(r["success_rate"] for r in recs) / len(recs)
-        cells = []
+        paired = all(REFERENCE in r["variants"] for r in recs)
+        reference = (sum(r["variants"][REFERENCE]["success_rate"] for r in recs) / len(recs)
+                     if paired else default)  # fmt: skip
+        cells = [_pct(reference) if paired else ""]
         for name in SCENE_ORDER:
             rates = [r["variants"][name]["success_rate"] for r in recs if name in r["variants"]]
             if len(rates) < len(recs):
                 cells.append("")
                 continue
             rate = sum(rates) / len(rates)
-            share = f" ({100 * rate / default:.0f} %)" if default > 0 else ""
+            mark = "" if paired else "*"
+            share = f" ({100 * rate / reference:.0f} %{mark})" if reference > 0 else ""
             cells.append(f"{_pct(rate)}{share}")
         episodes = sorted({v["episodes"] for r in recs for v in r["variants"].values()})
         lines.append(f"| {task} | `{label}` | {len(recs)} | {'/'.join(map(str, episodes))} | "
@@ -481,7 +492,9 @@ def scene_details(records) -> str:
              "| task | preset | scene | success % | pointflow | keypose mm | keypose deg |",
              "|---|---|---|---|---|---|---|"]  # fmt: skip
     for (task, label), (r, *_) in cells_by_key:
-        scenes = {"default": r, **{n: r["variants"][n] for n in SCENE_ORDER if n in r["variants"]}}
+        scenes = {"default": r, **{f"{n}{' (same resets)' if n == REFERENCE else ''}":
+                                   r["variants"][n] for n in (REFERENCE, *SCENE_ORDER)
+                                   if n in r["variants"]}}  # fmt: skip
         for name, v in scenes.items():
             lines.append(
                 f"| {task} | `{label}` | {name} | {_pct(v['success_rate'])} | "

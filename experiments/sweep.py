@@ -467,6 +467,21 @@ def scene_seed(config) -> int:
     return int(config.eval.seed) + 1000
 
 
+# The scene every other scene is compared with: the default scene at the scenes' seed, so
+# that a share compares episodes of the same initial states (a variant draws its colours,
+# light and distractors from keys folded out of the reset key, never the objects' poses).
+SCENE_REFERENCE = "default"
+
+
+def scene_list(names) -> list[str]:
+    """The scenes a cell is scored on for ``names`` (``envs_mjx.variants`` names or groups):
+    :data:`SCENE_REFERENCE` first, then the others in order; none without others."""
+    from envs_mjx import variants as scenes
+
+    others = [v for v in scenes.expand(names) if v != scenes.DEFAULT]
+    return [SCENE_REFERENCE, *others] if others else []
+
+
 SCENE_RECORDS = "scene_evals"
 
 
@@ -565,6 +580,44 @@ def run_cell(cell: Cell, *, episodes: int, results_dir: str, runs_dir: str,
     except Exception as error:  # noqa: BLE001 -- a failed cell is a result, kept in its file
         wall.setdefault("total", time.perf_counter() - start)
         record = failed_record(cell, config, error, wall)
+    errors.write_json_atomic(result_path(results_dir, cell), record, indent=2)
+    return record
+
+
+def missing_scenes(record: dict, scene_variants) -> list[str]:
+    """The scenes of ``scene_variants`` that a done record has not been scored on."""
+    if record.get("status") != "done":
+        return []
+    return [v for v in scene_variants if v not in (record.get("variants") or {})]
+
+
+def complete_scenes(cell: Cell, record: dict, *, episodes: int, results_dir: str,
+                    runs_dir: str, scene_variants, scene_episodes: int = 0,
+                    log=print) -> dict | None:  # fmt: skip
+    """Scores a finished cell on the scenes its record lacks, with the policy of its run
+    directory, and rewrites its results file (the scenes merged in, their time added to
+    ``wall_s["scenes"]``); returns the new record, or None when nothing is missing, the
+    run is not on this machine, or the cell's config is no longer the record's."""
+    from ppi_jax import checkpoint
+
+    missing = missing_scenes(record, scene_variants)
+    workdir = run_dir(runs_dir, cell)
+    if not missing or not os.path.isdir(checkpoint.checkpoint_dir(workdir)):
+        return None
+    config = cell_config(cell, episodes)
+    if config_hash(config) != record.get("config_hash"):
+        log(f"  {cell.name}: config differs from its results file's; scenes not added")
+        return None
+    start = time.perf_counter()
+    trained = {"step": record.get("train_steps"), "best_step": record.get("best_step")}
+    scene = evaluate_scenes(config, workdir, missing, scene_episodes or episodes, log,
+                            trained=trained)  # fmt: skip
+    merged = {**(record.get("variants") or {}), **scene}
+    order = [v for v in scene_variants if v in merged] + [v for v in merged
+                                                          if v not in scene_variants]  # fmt: skip
+    wall = dict(record.get("wall_s") or {})
+    wall["scenes"] = round(wall.get("scenes", 0.0) + time.perf_counter() - start, 1)
+    record = {**record, "variants": {v: merged[v] for v in order}, "wall_s": wall}
     errors.write_json_atomic(result_path(results_dir, cell), record, indent=2)
     return record
 
@@ -671,9 +724,7 @@ def parse_cells(args) -> list[Cell]:
         raise ValueError("--episodes must be >= 1 and --scene_episodes >= 0")
     if any(s < 0 for s in args.seeds):
         raise ValueError(f"--seeds must be >= 0, got {args.seeds}")
-    from envs_mjx import variants as scenes
-
-    args.scene_variants = [v for v in scenes.expand(args.scene_variants) if v != scenes.DEFAULT]
+    args.scene_variants = scene_list(args.scene_variants)
     cells = grid(tasks, variants, args.seeds, args.preset, args.tag, args.overrides)
     if args.overrides:
         cell_config(cells[0], args.episodes)  # a bad key fails now, not in the first cell
@@ -698,6 +749,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         for cell, (seconds, source) in zip(left, estimates, strict=True):
             print(f"  {cell.name}: about {_fmt_s(seconds)} (from {source})")
+        for cell in cells if args.scene_variants else []:
+            record = read_record(result_path(args.results, cell))
+            if cell not in left and missing_scenes(record, args.scene_variants):
+                print(f"  {cell.name}: finished, without the scenes "
+                      f"{', '.join(missing_scenes(record, args.scene_variants))}")  # fmt: skip
         return 0
     from absl import logging
 
@@ -707,6 +763,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.demos_only:
         return make_stores(left, args.episodes)
     failures = 0
+    finished = [c for c in cells if c not in left] if args.scene_variants else []
+    for cell in finished:
+        record = read_record(result_path(args.results, cell))
+        lacking = missing_scenes(record, args.scene_variants)
+        if lacking:
+            print(f"{cell.name}: finished; scoring its missing scenes {', '.join(lacking)}",
+                  flush=True)  # fmt: skip
+            done = complete_scenes(cell, record, episodes=args.episodes,
+                                   results_dir=args.results, runs_dir=args.runs,
+                                   scene_variants=args.scene_variants,
+                                   scene_episodes=args.scene_episodes)  # fmt: skip
+            if done is None:
+                print(f"{cell.name}: its run is not here (or its config changed): left as it is")
     for i, cell in enumerate(left, 1):
         print(f"[{i}/{len(left)}] {cell.name}: start", flush=True)
         record = run_cell(cell, episodes=args.episodes, results_dir=args.results,

@@ -118,10 +118,34 @@ def test_generalisation_rows_give_each_scenes_share_of_the_default():
     header = next(ln for ln in lines if ln.startswith("| task")).split(" | ")
     cell = dict(zip(header, row, strict=True))
     assert cell["default"] == "70.0" and cell["episodes"] == "200" and cell["seeds"] == "2"
-    assert cell["unseen_color"] == "40.0 (57 %)"  # 0.4 / 0.7
-    assert cell["lighting_dark"] == "20.0 (29 %)"  # mean of 0.0 and 0.4
+    assert cell["unseen_color"] == "40.0 (57 %*)"  # 0.4 / 0.7, no same-resets default
+    assert cell["lighting_dark"] == "20.0 (29 %*)"  # mean of 0.0 and 0.4
     assert results_table.generalisation([_record("push_box")]) == ""
     assert text in results_table.overview(recs)
+
+
+def test_the_shares_are_of_the_default_at_the_scenes_seed_where_every_seed_has_it():
+    def scored(task, seed, rate, reference=None):
+        rec = _record(task, seed=seed, rate=rate)
+        rec["variants"] = {n: {"success_rate": 0.45, "episodes": 200} for n in
+                           results_table.SCENE_ORDER}  # fmt: skip
+        if reference is not None:
+            rec["variants"]["default"] = {"success_rate": reference, "episodes": 200}
+        return rec
+
+    recs = [scored("lift_ball", 0, 0.8, 0.5), scored("lift_ball", 1, 0.6, 0.4),
+            scored("push_box", 0, 0.9, 0.5), scored("push_box", 1, 0.9)]  # fmt: skip
+    lines = results_table.generalisation(recs).splitlines()
+    header = next(ln for ln in lines if ln.startswith("| task")).split(" | ")
+    rows = {ln.split(" | ")[0][2:]: dict(zip(header, ln.split(" | "), strict=True))
+            for ln in lines if ln.startswith(("| lift_ball", "| push_box"))}  # fmt: skip
+    ball, box = rows["lift_ball"], rows["push_box"]
+    assert ball["default"] == "70.0" and ball["default, same resets"] == "45.0"
+    assert ball["unseen_color"] == "45.0 (100 %)"  # 0.45 / 0.45, not / 0.7
+    # One seed without the reference: the row falls back to its own default, marked.
+    assert box["default, same resets"] == "" and box["unseen_color"] == "45.0 (50 %*)"
+    details = results_table.scene_details(recs)
+    assert "| lift_ball | `cpu` | default (same resets) | 50.0 |" in details
 
 
 def test_scene_details_list_each_scene_with_its_interface_errors():

@@ -56,10 +56,14 @@ def test_cli_error_line_and_exit_2(capsys):
     assert capsys.readouterr().err.startswith("error: unknown task 'nope'")
 
 
-def test_scene_groups_expand_without_the_default():
+def test_scene_groups_expand_after_the_default_at_the_scenes_seed():
     args = _args(tasks=["lift_ball"], scene_variants=["lighting", "default"])
     sweep.parse_cells(args)
-    assert args.scene_variants == ["lighting_dark", "lighting_flicker"]
+    # The default scene comes first, once: the reference the other scenes are shares of.
+    assert args.scene_variants == ["default", "lighting_dark", "lighting_flicker"]
+    args = _args(tasks=["lift_ball"], scene_variants=["default"])
+    sweep.parse_cells(args)
+    assert args.scene_variants == []  # no scene to compare with it
 
 
 def _write(root, cell, status, success=0.5, wall=100.0, machine=None):
@@ -327,6 +331,44 @@ def test_an_interrupted_cell_keeps_its_finished_scenes(tmp_path, monkeypatch):
     sweep.evaluate_scenes(config, str(tmp_path), scenes[:1], 6, log=lambda m: None,
                           trained={"step": 10, "best_step": 10})  # fmt: skip
     assert evaluated[3:] == ["lighting_dark", "lighting_dark"]
+
+
+def test_a_finished_cell_is_scored_on_the_scenes_its_record_lacks(tmp_path, monkeypatch):
+    from ppi_jax import checkpoint
+
+    cell = sweep.Cell("lift_ball", "ppi", "cpu", 0)
+    config = sweep.cell_config(cell, 4)
+    results, runs = str(tmp_path / "results"), str(tmp_path / "runs")
+    old = {"success_rate": 0.5, "episodes": 4}
+    record = {"task": cell.task, "status": "done", "success_rate": 0.7, "train_steps": 8,
+              "best_step": 8, "config_hash": sweep.config_hash(config),
+              "wall_s": {"train": 1.0, "scenes": 2.0},
+              "variants": {"unseen_color": old}}  # fmt: skip
+    errors.write_json_atomic(sweep.result_path(results, cell), record)
+    asked = []
+
+    def fake_scenes(config, workdir, names, episodes, log, trained):
+        asked.append((list(names), episodes, trained))
+        return {n: {"success_rate": 0.25, "episodes": episodes} for n in names}
+
+    monkeypatch.setattr(sweep, "evaluate_scenes", fake_scenes)
+    scenes = ["default", "unseen_color", "lighting_dark"]
+    kw = dict(episodes=4, results_dir=results, runs_dir=runs, scene_variants=scenes,
+              log=lambda m: None)  # fmt: skip
+    # No run directory here: nothing evaluated, the file unchanged.
+    assert sweep.complete_scenes(cell, record, **kw) is None and asked == []
+    os.makedirs(checkpoint.checkpoint_dir(sweep.run_dir(runs, cell)))
+    new = sweep.complete_scenes(cell, record, **kw)
+    assert asked == [(["default", "lighting_dark"], 4, {"step": 8, "best_step": 8})]
+    assert list(new["variants"]) == scenes and new["variants"]["unseen_color"] == old
+    assert new["variants"]["default"]["success_rate"] == 0.25
+    assert new["success_rate"] == 0.7 and new["wall_s"]["scenes"] >= 2.0
+    assert sweep.read_record(sweep.result_path(results, cell)) == new
+    assert sweep.missing_scenes(new, scenes) == []
+    assert sweep.complete_scenes(cell, new, **kw) is None and len(asked) == 1
+    # A record of another config (other episodes) is left as it is.
+    assert sweep.complete_scenes(cell, record, **{**kw, "episodes": 6}) is None
+    assert sweep.missing_scenes({**record, "status": "failed"}, scenes) == []
 
 
 def test_compile_cache_keeps_the_one_the_process_has(tmp_path):
