@@ -151,6 +151,17 @@ def _assert_obs_change(task: str, name: str, ref_obs: dict, obs: dict, env) -> N
         assert picked < picked_ref, (task, picked, picked_ref)  # a smaller object, fewer points
 
 
+def _assert_same_resets(name: str, ref_state, state) -> None:
+    """A variant resets the task's objects where the default scene does for the same key
+    (its colours, light and distractors come from keys folded out of the reset key), so
+    the scenes' success rates compare episodes of the same initial states."""
+    ref, pose = np.asarray(ref_state.info["object_pose"]), np.asarray(state.info["object_pose"])
+    if name == "unseen_size":  # a smaller object rests lower: the same place on the table
+        np.testing.assert_allclose(pose[:, :2], ref[:, :2], atol=1e-6, err_msg=name)
+    else:
+        np.testing.assert_allclose(pose, ref, atol=1e-6, err_msg=name)
+
+
 # One env compile per variant (CI time): the fast run takes two whose observation checks
 # are exact; every variant of every task (flicker included) runs in the slow test below.
 FAST_VARIANTS = ("lighting_dark", "distractors_many")
@@ -158,11 +169,12 @@ FAST_VARIANTS = ("lighting_dark", "distractors_many")
 
 def test_variants_change_the_observation_of_lift_ball():
     key = jax.random.PRNGKey(5)
-    ref_obs, _ = _obs(envs_mjx.load("lift_ball"), key)
+    ref_obs, ref_state = _obs(envs_mjx.load("lift_ball"), key)
     for name in FAST_VARIANTS:
         env = envs_mjx.load("lift_ball", variant=name)
-        obs, _ = _obs(env, key)
+        obs, state = _obs(env, key)
         _assert_obs_change("lift_ball", name, ref_obs, obs, env)
+        _assert_same_resets(name, ref_state, state)
 
 
 @pytest.mark.slow
@@ -181,8 +193,9 @@ def test_flicker_changes_every_step():
 @pytest.mark.parametrize("task", envs_mjx.ALL_TASKS)
 def test_every_variant_changes_the_observation_of_every_task(task):
     key = jax.random.PRNGKey(1)
-    ref_obs, _ = _obs(envs_mjx.load(task), key)
+    ref_obs, ref_state = _obs(envs_mjx.load(task), key)
     for name in variants.ALL_VARIANTS[1:]:
         env = envs_mjx.load(task, variant=name)
-        obs, _ = _obs(env, key)
+        obs, state = _obs(env, key)
         _assert_obs_change(task, name, ref_obs, obs, env)
+        _assert_same_resets(name, ref_state, state)
