@@ -29,6 +29,7 @@ import sys
 
 from experiments import paper_results
 from experiments.sweep import RESULTS_DIR, iter_records, record_label
+from experiments.sweep import SCENE_REFERENCE as REFERENCE
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 README = "README.md"
@@ -42,8 +43,6 @@ VARIANT_ORDER = ("ppi", "continuous_on_pointflow", "continuous_on_keypose", "key
 # of the default scene's success each should keep.
 SCENE_ORDER = ("unseen_color", "unseen_size", "lighting_dark", "lighting_flicker",
                "distractors_few", "distractors_many")  # fmt: skip
-# The default scene evaluated at the scenes' seed (experiments.sweep.SCENE_REFERENCE).
-REFERENCE = "default"
 GENERALISATION_COLUMNS = ("task", "preset", "seeds", "episodes", "default",
                           "default, same resets", *SCENE_ORDER)  # fmt: skip
 SCENE_TARGET = {name: 0.75 if name == "unseen_size" else 0.9 for name in SCENE_ORDER}

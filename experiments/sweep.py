@@ -591,6 +591,20 @@ def missing_scenes(record: dict, scene_variants) -> list[str]:
     return [v for v in scene_variants if v not in (record.get("variants") or {})]
 
 
+def finished_without_scenes(cells, left, results_dir: str, scene_variants) -> list:
+    """``(cell, record, missing)`` for each finished cell of ``cells`` (not in ``left``)
+    whose done record lacks scenes of ``scene_variants``."""
+    out = []
+    for cell in cells if scene_variants else []:
+        if cell in left:
+            continue
+        record = read_record(result_path(results_dir, cell))
+        missing = missing_scenes(record, scene_variants)
+        if missing:
+            out.append((cell, record, missing))
+    return out
+
+
 def complete_scenes(cell: Cell, record: dict, *, episodes: int, results_dir: str,
                     runs_dir: str, scene_variants, scene_episodes: int = 0,
                     log=print) -> dict | None:  # fmt: skip
@@ -749,11 +763,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         for cell, (seconds, source) in zip(left, estimates, strict=True):
             print(f"  {cell.name}: about {_fmt_s(seconds)} (from {source})")
-        for cell in cells if args.scene_variants else []:
-            record = read_record(result_path(args.results, cell))
-            if cell not in left and missing_scenes(record, args.scene_variants):
-                print(f"  {cell.name}: finished, without the scenes "
-                      f"{', '.join(missing_scenes(record, args.scene_variants))}")  # fmt: skip
+        for cell, _, missing in finished_without_scenes(cells, left, args.results,
+                                                        args.scene_variants):  # fmt: skip
+            print(f"  {cell.name}: finished, without the scenes {', '.join(missing)}")
         return 0
     from absl import logging
 
@@ -763,19 +775,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.demos_only:
         return make_stores(left, args.episodes)
     failures = 0
-    finished = [c for c in cells if c not in left] if args.scene_variants else []
-    for cell in finished:
-        record = read_record(result_path(args.results, cell))
-        lacking = missing_scenes(record, args.scene_variants)
-        if lacking:
-            print(f"{cell.name}: finished; scoring its missing scenes {', '.join(lacking)}",
-                  flush=True)  # fmt: skip
-            done = complete_scenes(cell, record, episodes=args.episodes,
-                                   results_dir=args.results, runs_dir=args.runs,
-                                   scene_variants=args.scene_variants,
-                                   scene_episodes=args.scene_episodes)  # fmt: skip
-            if done is None:
-                print(f"{cell.name}: its run is not here (or its config changed): left as it is")
+    for cell, record, missing in finished_without_scenes(cells, left, args.results,
+                                                         args.scene_variants):  # fmt: skip
+        print(f"{cell.name}: finished; scoring its missing scenes {', '.join(missing)}",
+              flush=True)  # fmt: skip
+        done = complete_scenes(cell, record, episodes=args.episodes, results_dir=args.results,
+                               runs_dir=args.runs, scene_variants=args.scene_variants,
+                               scene_episodes=args.scene_episodes)  # fmt: skip
+        if done is None:
+            print(f"{cell.name}: its run is not here (or its config changed): left as it is")
     for i, cell in enumerate(left, 1):
         print(f"[{i}/{len(left)}] {cell.name}: start", flush=True)
         record = run_cell(cell, episodes=args.episodes, results_dir=args.results,

@@ -355,6 +355,9 @@ def test_a_finished_cell_is_scored_on_the_scenes_its_record_lacks(tmp_path, monk
     scenes = ["default", "unseen_color", "lighting_dark"]
     kw = dict(episodes=4, results_dir=results, runs_dir=runs, scene_variants=scenes,
               log=lambda m: None)  # fmt: skip
+    lacking = sweep.finished_without_scenes([cell], [], results, scenes)
+    assert [(c, m) for c, _, m in lacking] == [(cell, ["default", "lighting_dark"])]
+    assert sweep.finished_without_scenes([cell], [cell], results, scenes) == []  # not finished
     # No run directory here: nothing evaluated, the file unchanged.
     assert sweep.complete_scenes(cell, record, **kw) is None and asked == []
     os.makedirs(checkpoint.checkpoint_dir(sweep.run_dir(runs, cell)))
@@ -365,6 +368,7 @@ def test_a_finished_cell_is_scored_on_the_scenes_its_record_lacks(tmp_path, monk
     assert new["success_rate"] == 0.7 and new["wall_s"]["scenes"] >= 2.0
     assert sweep.read_record(sweep.result_path(results, cell)) == new
     assert sweep.missing_scenes(new, scenes) == []
+    assert sweep.finished_without_scenes([cell], [], results, scenes) == []
     assert sweep.complete_scenes(cell, new, **kw) is None and len(asked) == 1
     # A record of another config (other episodes) is left as it is.
     assert sweep.complete_scenes(cell, record, **{**kw, "episodes": 6}) is None
