@@ -2,14 +2,10 @@
 
 import json
 
-import jax
 import numpy as np
 import pytest
 
 from experiments import open_loop
-from experiments.configs import ppi
-from ppi_jax import checkpoint, data, presets
-from ppi_jax import policy as policy_lib
 
 
 def test_errors_are_per_arm_at_the_next_and_over_all_keyframes():
@@ -66,31 +62,40 @@ def test_frames_are_distinct_sorted_and_seeded():
     assert np.array_equal(open_loop.pick_frames(pool[:4], 10, seed=3), pool[:4])
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """A tiny run directory with random weights over a synthetic store."""
-    root = tmp_path_factory.mktemp("open_loop")
-    store = str(root / "store.zarr")
-    data.write_synthetic_store(store, num_episodes=5, episode_len=16, num_points=48, seed=1)
-    c = ppi.get_config("lift_ball,cpu")
-    c.model = presets.model_config("tiny", c.model.variant)
-    c.data.path, c.data.crop_lo, c.data.crop_hi, c.data.pad_to = store, (), (), 0
-    workdir = root / "run"
-    workdir.mkdir()
-    (workdir / "config.json").write_text(c.to_json(sort_keys=True))
-    ds = data.load_dataset(store, c.model, c.data, int(c.seed))
-    policy_lib.save_policy_spec(str(workdir), c.model, ds.normalizer)
-    pol = policy_lib.make_policy(c.model, ds.normalizer)
-    params = jax.jit(pol.init)(jax.random.PRNGKey(0), policy_lib.example_batch(c.model, 1))
-    manager = checkpoint.make_manager(str(workdir), async_save=False)
-    checkpoint.save(manager, 1, params, {"unused": np.zeros(1)}, params, {"val_loss": 1.0})
-    manager.wait_until_finished()
-    manager.close()
-    return str(workdir), ds
+def test_following_is_the_slope_of_prediction_on_label():
+    rng = np.random.default_rng(2)
+    label = rng.uniform(-0.05, 0.05, size=(40, 2, 3))
+    label[:, :, 2] = 0.9  # heights that never vary
+    predicted = label.copy()
+    predicted[:, 0, 0] = 0.3 * label[:, 0, 0] + 0.2  # the left hand barely follows x
+    predicted[:, 1, 1] = label[:, 1, 1] + rng.normal(0, 0.004, 40)  # right: y with noise
+    out = open_loop.following(predicted, label)
+    assert out["left"]["x"]["slope"] == pytest.approx(0.3)
+    assert out["left"]["x"]["residual_mm"] == pytest.approx(0.0, abs=1e-6)
+    assert out["left"]["x"]["label_spread_mm"] == pytest.approx(1e3 * label[:, 0, 0].std())
+    assert out["left"]["y"]["slope"] == pytest.approx(1.0)
+    assert out["right"]["y"]["slope"] == pytest.approx(1.0, abs=0.1)
+    assert out["right"]["y"]["residual_mm"] == pytest.approx(4.0, rel=0.3)
+    assert out["right"]["z"]["slope"] is None and out["right"]["z"]["label_spread_mm"] == 0.0
+    table = open_loop.format_table({
+        split: {"frames": 1, "pointflow_mm": None, "left": None, "right": None,
+                "first_frames": {"frames": 40, "following": out}}
+        for split in ("train", "val")})  # fmt: skip
+    assert "| train | 40 | left | 0.30 (0 / " in table and "| n/a (0 / 0) |" in table
+    with pytest.raises(ValueError, match="at least 2"):
+        open_loop.following(predicted[:1], label[:1])
+    with pytest.raises(ValueError, match="expected two"):
+        open_loop.following(predicted[:, :, :2], label[:, :, :2])
 
 
-def test_the_cli_scores_both_splits_of_the_runs_store(run, tmp_path, capsys):
-    workdir, ds = run
+def test_first_frames_are_the_episodes_starts_within_the_split():
+    episode = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2, 3])
+    assert open_loop.first_frames(episode, np.array([0, 1, 2, 5, 6, 7, 8])).tolist() == [0, 5]
+    assert open_loop.first_frames(episode, np.arange(10)).tolist() == [0, 3, 5, 9]
+
+
+def test_the_cli_scores_both_splits_of_the_runs_store(tiny_run, tmp_path, capsys):
+    workdir, ds = tiny_run
     out = tmp_path / "open_loop.json"
     assert open_loop.main(["--workdir", workdir, "--frames", "6", "--batch_size", "4",
                            "--json", str(out)]) == 0  # fmt: skip
@@ -99,6 +104,9 @@ def test_the_cli_scores_both_splits_of_the_runs_store(run, tmp_path, capsys):
     assert result["val"]["frames"] == min(6, len(ds.val_frames))
     for split in ("train", "val"):
         assert result[split]["pointflow_mm"] > 0 and result[split]["left"]["next_keypose_mm"] > 0
+    first = result["train"]["first_frames"]
+    assert first["frames"] == len(ds.train_episodes)
+    assert first["following"]["left"]["x"]["label_spread_mm"] > 0
     assert "| val |" in capsys.readouterr().out
 
 
