@@ -218,6 +218,7 @@ class RelativeAttention(nn.Module):
     dtype: Dtype | None = None
     attention_implementation: str | None = None
     adaln_kv: bool = False
+    rotary_scale: float = 1.0
 
     def setup(self):
         if self.width < 1 or self.num_heads < 1:
@@ -238,6 +239,11 @@ class RelativeAttention(nn.Module):
         self.v_proj = nn.Dense(self.width, dtype=self.dtype)
         self.out_proj = nn.Dense(self.width, dtype=self.dtype)
         self.norm = nn.LayerNorm(dtype=self.dtype)
+
+    def _rotary(self, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Rotary cosines and sines of positions (B, L, 3) scaled by ``rotary_scale``."""
+        scale = float(self.rotary_scale)
+        return rotary.rotary_cos_sin(pos if scale == 1.0 else pos * scale, self.width)
 
     def _split(self, t: jax.Array) -> jax.Array:
         return einops.rearrange(t, "b l (h d) -> b l h d", h=self.num_heads)
@@ -263,7 +269,7 @@ class RelativeAttention(nn.Module):
         v = self.v_proj(context)
         if context_pos is not None:
             _check_positions(context_pos, context, "context_pos")
-            k = rotary.apply_rotary(k, *rotary.rotary_cos_sin(context_pos, self.width))
+            k = rotary.apply_rotary(k, *self._rotary(context_pos))
         return self._split(k), self._split(v)
 
     def _heads(
@@ -331,7 +337,7 @@ class RelativeAttention(nn.Module):
         q = self.q_proj(h)
         if query_pos is not None:
             # Rotate over the full width before the head split (REFERENCE.md §2).
-            q = rotary.apply_rotary(q, *rotary.rotary_cos_sin(query_pos, self.width))
+            q = rotary.apply_rotary(q, *self._rotary(query_pos))
         mask = None
         if context_mask is not None:
             expected = k.shape[:2]
@@ -465,6 +471,7 @@ class AttentionBlock(nn.Module):
     attention_implementation: str | None = None
     adaln_kv: bool = False
     ffn_residual: str = "modulated"
+    rotary_scale: float = 1.0
 
     def setup(self):
         self.attention = RelativeAttention(
@@ -474,6 +481,7 @@ class AttentionBlock(nn.Module):
             dtype=self.dtype,
             attention_implementation=self.attention_implementation,
             adaln_kv=self.adaln_kv,
+            rotary_scale=self.rotary_scale,
         )
         self.ffn = FeedForward(
             self.width,
@@ -524,6 +532,7 @@ class _StackLayer(nn.Module):
     adaln_kv: bool
     ffn_residual: str
     num_queries: int | None = None
+    rotary_scale: float = 1.0
 
     @nn.compact
     def __call__(self, x, x_pos, cond, mask):
@@ -536,6 +545,7 @@ class _StackLayer(nn.Module):
             attention_implementation=self.attention_implementation,
             adaln_kv=self.adaln_kv,
             ffn_residual=self.ffn_residual,
+            rotary_scale=self.rotary_scale,
             name="block",
         )
         return block(x, x_pos, cond, context_mask=mask, num_queries=self.num_queries), None
@@ -577,6 +587,7 @@ class AttentionStack(nn.Module):
     prefix_outputs: bool = False
     adaln_kv: bool = False
     ffn_residual: str = "modulated"
+    rotary_scale: float = 1.0
 
     @nn.compact
     def __call__(
@@ -619,9 +630,13 @@ class AttentionStack(nn.Module):
                 length=num_scanned,
                 unroll=num_scanned if self.unroll <= 0 else min(self.unroll, num_scanned),
             )
-            x, _ = scanned(*args, name="layers")(x, x_pos, cond, mask)
+            x, _ = scanned(*args, rotary_scale=self.rotary_scale, name="layers")(
+                x, x_pos, cond, mask
+            )
         if self.prefix_outputs:
-            x, _ = layer_cls(*args, num_outputs, name="last")(x, x_pos, cond, mask)
+            x, _ = layer_cls(*args, num_outputs, rotary_scale=self.rotary_scale, name="last")(
+                x, x_pos, cond, mask
+            )
         return x
 
 

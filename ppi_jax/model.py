@@ -261,6 +261,7 @@ def layer_kwargs(cfg) -> dict:
         attention_implementation=cfg.get("attention_implementation") or None,
         adaln_kv=bool(cfg.adaln_kv),
         ffn_residual=cfg.ffn_residual,
+        rotary_scale=float(cfg.get("rotary_scale", 1.0)),
     )
 
 

@@ -102,6 +102,11 @@ def _base() -> ml_collections.ConfigDict:
     # input) | "none" (zeros: the policy sees geometry only, so lighting and object
     # colour cannot change its input).
     c.point_features = "colors"
+    # Factor on the (normalised) positions that rotate queries and keys (ppi_jax.rotary):
+    # 1 is the authors' form, whose fastest frequency turns 1 rad per normalised unit
+    # (about 0.6 m here), so positions 1 cm apart differ by about 0.016 rad; a factor s
+    # makes every frequency s times faster.
+    c.rotary_scale = 1.0
     c.lang_dim = 1024
     c.state_hidden = 128
     c.num_query = 200
@@ -286,6 +291,8 @@ def validate(cfg) -> None:
     for key, valid in CHOICES.items():
         if key in cfg and cfg[key] not in valid:
             raise ValueError(f"model.{key}={cfg[key]!r}; valid: {valid}")
+    if not float(cfg.get("rotary_scale", 1.0)) > 0:
+        raise ValueError(f"model.rotary_scale={cfg.rotary_scale!r} must be > 0")
     if cfg.get("sinusoid_shift", 0) not in (0, 1):
         raise ValueError(f"model.sinusoid_shift={cfg.sinusoid_shift!r}; valid: 0, 1")
     if int(cfg.get("pointflow_head_layers", 0)) < 0:

@@ -581,3 +581,34 @@ def test_attention_kernel_keeps_cudnn_only_where_it_applies():
     assert layers.attention_kernel("cudnn", head12, head12) is None
     f32 = jnp.zeros((2, 64, 9, 32), jnp.float32)
     assert layers.attention_kernel("cudnn", f32, f32) is None
+
+
+@pytest.mark.parametrize("prefix", [False, True])
+def test_rotary_scale_is_a_factor_on_every_rotated_position(attention, prefix):
+    # rotary_scale=s must equal rotating by positions s times as far apart, in a cross- and
+    # a self-attention layer and in every layer of a stack (the pose heads' prefix form
+    # too), with the same parameters; and it must change the output.
+    variables, _, _ = attention
+    x, s = _inputs(3), 3.0
+    cross = (x["query"], x["context"], x["query_pos"], x["context_pos"], x["cond"])
+    scaled = (x["query"], x["context"], s * x["query_pos"], s * x["context_pos"], x["cond"])
+    got = layers.RelativeAttention(D, H, rotary_scale=s).apply(variables, *cross)
+    expected = layers.RelativeAttention(D, H).apply(variables, *scaled)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-5)
+    plain = layers.RelativeAttention(D, H).apply(variables, *cross)
+    assert np.abs(np.asarray(plain) - np.asarray(got)).max() > 1e-3
+    kv = layers.RelativeAttention(D, H, rotary_scale=s).apply(
+        variables, x["context"], x["context_pos"], method="project_context"
+    )
+    via_kv = layers.RelativeAttention(D, H, rotary_scale=s).apply(
+        variables, x["query"], None, x["query_pos"], None, x["cond"], context_kv=kv
+    )
+    np.testing.assert_allclose(np.asarray(via_kv), np.asarray(got), atol=1e-5)
+    kwargs = dict(prefix_outputs=prefix)
+    stack = layers.AttentionStack(2, D, H, ffn_hidden=16, **kwargs)
+    n = {"num_outputs": 2} if prefix else {}
+    v = _random_variables(stack, x["query"], x["query_pos"], x["cond"], **n)
+    fast = layers.AttentionStack(2, D, H, ffn_hidden=16, rotary_scale=s, **kwargs)
+    got = fast.apply(v, x["query"], x["query_pos"], x["cond"], **n)
+    expected = stack.apply(v, x["query"], s * x["query_pos"], x["cond"], **n)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-5)

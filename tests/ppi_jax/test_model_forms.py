@@ -162,3 +162,28 @@ def test_faithful_and_compact_forms_differ_only_by_their_config_keys():
     assert {"pointflow_cross_0", "pointflow_head_stack", "proprio_cond_mlp", "open_keypose",
             "lang_cross_1"} <= trees[0] - trees[1]  # fmt: skip
     assert {"arm_embedding", "lang_cross"} <= trees[1] - trees[0]
+
+
+def test_rotary_scale_keeps_the_parameters_and_changes_the_denoiser():
+    # A checkpoint of either setting loads into the other (same tree); the faster rotation
+    # changes what the attention layers compute. Its effect on each layer is asserted in
+    # tests/ppi_jax/test_layers.py.
+    cfg = tiny_config("ppi")
+    fast = tiny_config("ppi")
+    fast.rotary_scale = 4.0
+    presets.validate(fast)
+    batch = policy_lib.example_batch(cfg, 2, jax.random.PRNGKey(3))
+    nrm = policy_lib.default_normalizer(cfg)
+    plain_policy = policy_lib.make_policy(cfg, nrm)
+    fast_policy = policy_lib.make_policy(fast, nrm)
+    params = plain_policy.init(jax.random.PRNGKey(0), batch)
+    assert jax.tree.structure(params) == jax.tree.structure(
+        jax.eval_shape(fast_policy.init, jax.random.PRNGKey(0), batch)
+    )
+    key = jax.random.PRNGKey(5)
+    a, _ = plain_policy.loss(params, batch, key)
+    b, _ = fast_policy.loss(params, batch, key)
+    assert abs(float(a) - float(b)) > 1e-4
+    fast.rotary_scale = 0.0
+    with pytest.raises(ValueError, match="rotary_scale"):
+        presets.validate(fast)
