@@ -3,15 +3,18 @@
     python -m experiments.keypose_sensitivity --workdir RUN [--frames 64] [--shift_mm 20]
         [--split val] [--json OUT]
 
-On frames of the run's demonstrations (no simulator) the policy is sampled three times
-with the same noise: on the frame as it is, with the observed hand positions
-(``proprio[..., :3]``) moved by ``shift`` along x (then y), and with the whole point cloud
-(the policy's points and the query points) moved by the same ``shift``. The printed
+On frames of the run's demonstrations (no simulator) the policy is sampled with the same
+noise on the frame as it is and with one input moved by ``shift`` along x (then y): the
+observed hand positions (``proprio[..., :3]``), the whole point cloud (the policy's points
+and the query points), the tracked object alone (its points among the policy's, and the
+query points, which lie on it), or hands and cloud together. The printed
 sensitivity is the predicted keyposes' move along that axis divided by ``shift``, per arm,
 for the next keypose and the farthest (K-th), on the frames where that hand is open (it
 has yet to grasp) and where it is closed:
 
-- cloud ~1, proprio ~0: the keyposes go where the scene says, whatever the hand's pose.
+- object ~1, proprio ~0: the keyposes go where the object is, whatever the hand's pose
+  (a grasp keypose of a policy that reads the object's place follows it; one that held
+  the object already moves with it too).
 - cloud ~0, proprio ~1: they are placed relative to the hand (copying its pose); a
   closed-loop error of the hand then carries into the next keypose instead of being
   corrected from the scene.
@@ -34,15 +37,23 @@ from experiments.open_loop import ARMS, pick_frames
 from ppi_jax import errors
 
 AXES = ("x", "y")
-INPUTS = ("proprio", "cloud", "both")
+INPUTS = ("proprio", "cloud", "object", "both")
 PHASES = ("open", "closed")  # the hand's observed gripper state at the frame
 OPEN_THRESHOLD = 0.5  # proprio[..., 7] at or above: the hand is open
 
 
-def shifted(obs: dict, which: str, shift: np.ndarray) -> dict:
+def shifted(obs: dict, which: str, shift: np.ndarray, object_mask=None) -> dict:
     """``obs`` with the hands' positions (``proprio``), the points and query points
-    (``cloud``) or all of them (``both``) moved by ``shift`` (3,), in world units."""
+    (``cloud``), the points where ``object_mask`` (B, N) is True and the query points
+    (``object``) or hands and cloud (``both``) moved by ``shift`` (3,), in world units."""
     out = dict(obs)
+    if which == "object":
+        if object_mask is None:
+            raise ValueError("shifting the object needs its points' mask")
+        mask = np.asarray(object_mask, bool)[..., None]
+        out["points"] = np.where(mask, np.asarray(obs["points"]) + shift, obs["points"])
+        out["query_points"] = np.asarray(obs["query_points"]) + shift
+        return out
     if which in ("proprio", "both"):
         proprio = np.array(obs["proprio"], copy=True)
         proprio[..., :3] += shift
@@ -115,7 +126,7 @@ def keypose_sensitivity(workdir: str, *, frames: int = 64, shift_mm: float = 20.
     shift = 1e-3 * float(shift_mm)
     rng = np.random.default_rng([seed, 1])
     sens = {(name, axis): [] for name in INPUTS for axis in AXES}
-    is_open = []
+    is_open, on_object = [], []
     for start in range(0, len(picked), batch_size):
         chunk = picked[start : start + batch_size]
         batch = data.make_batch(ds, np.pad(chunk, (0, batch_size - len(chunk)), "edge"), rng)
@@ -126,17 +137,21 @@ def keypose_sensitivity(workdir: str, *, frames: int = 64, shift_mm: float = 20.
             for i, axis in enumerate(AXES):
                 vec = np.zeros(3, np.float32)
                 vec[i] = shift
-                moved = jax.device_get(sample(params, shifted(obs, name, vec), key))
+                moved_obs = shifted(obs, name, vec, batch.get("object_mask"))
+                moved = jax.device_get(sample(params, moved_obs, key))
                 sens[(name, axis)].append(
                     sensitivities(base, moved["keyposes"][: len(chunk)], shift, i)
                 )
         is_open.append(np.asarray(batch["proprio"])[: len(chunk), :, 7] >= OPEN_THRESHOLD)
+        on_object.append(np.asarray(batch["object_mask"])[: len(chunk)].sum(-1))
     joined = {k: np.concatenate(v) for k, v in sens.items()}
     return {
         "workdir": os.path.abspath(workdir),
         "split": split,
         "frames": int(len(picked)),
         "shift_mm": float(shift_mm),
+        # median count of the policy's points on the tracked object, per frame
+        "object_points": float(np.median(np.concatenate(on_object))),
         "arms": summarise(joined, np.concatenate(is_open)),
     }
 
@@ -150,7 +165,9 @@ def format_table(result: dict) -> str:
     head = " | ".join(f"{name} {axis}" for name in INPUTS for axis in AXES)
     lines = [
         f"Keyposes' move per unit shift of the input ({result['shift_mm']:.0f} mm, "
-        f"{result['frames']} {result['split']} frames): next / farthest keypose",
+        f"{result['frames']} {result['split']} frames, a median "
+        f"{result.get('object_points', 0):.0f} of the policy's points on the tracked object): "
+        "next / farthest keypose",
         "",
         f"| arm | hand | frames | {head} |",
         "|---|---|---|" + "---|" * (len(INPUTS) * len(AXES)),

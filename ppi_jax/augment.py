@@ -18,6 +18,15 @@ points only (the batch's ``object_mask``). Jittering every colour also hides wha
 hands and the table from the object; recolouring the object alone leaves those cues and
 teaches that the object is the object whatever its colour. Recolouring only a fraction
 of the samples (``fraction``) keeps the object's own colour in the rest.
+
+``translate_scene``: one random horizontal offset per sample added to every position of
+it, inputs and targets alike (the points, the query points, the hands, the keyposes, the
+actions, the pointflow). The attention sees only relative positions, but the encoders of
+the hands' pose, the query points and the noisy actions see absolute ones, so a policy can
+learn where an object usually lies instead of reading where it is; when the object's
+place varies little across the demonstrations (lift_tray: a 17 mm spread across the
+handles), that prior costs the loss little. Under the offsets only the scene tells where
+the targets are.
 """
 
 from __future__ import annotations
@@ -43,6 +52,41 @@ def perturb_proprio(batch: dict, key: jax.Array, std: float) -> dict:
     proprio = batch["proprio"]
     noise = std * jax.random.normal(key, proprio.shape[:-1] + (3,), proprio.dtype)
     return {**batch, "proprio": proprio.at[..., :3].add(noise)}
+
+
+# Batch entries holding positions: (key, how many leading components of the last axis).
+POSITION_ENTRIES = (("points", 3), ("query_points", 3), ("pointflow", 3), ("proprio", 3),
+                    ("keyposes", 3), ("actions", 3))  # fmt: skip
+
+
+def translate_scene(batch: dict, key: jax.Array, max_shift: float) -> dict:
+    """``batch`` with an offset uniform in +-``max_shift`` along x and y (z: 0), one per
+    sample, added to the positions of every entry of ``POSITION_ENTRIES`` it has.
+
+    Args:
+      batch: a training batch (``points (B, N, 3)``, ``query_points (B, Nq, 3)``,
+        ``proprio (B, 2, 8)``, ``keyposes (B, 2, K, 8)``, ``actions (B, 2, H, 8)``,
+        ``pointflow (B, K, Nq, 3)``; poses are [xyz, quaternion, open]).
+      key: PRNG key.
+      max_shift: half-width of the offset range (metres); 0 returns ``batch`` itself.
+    Returns:
+      A new dict; quaternions, openness and every other entry unchanged.
+    """
+    if max_shift < 0:
+        raise ValueError(f"translation max_shift must be >= 0, got {max_shift}")
+    if max_shift == 0:
+        return batch
+    b = batch["points"].shape[0]
+    xy = jax.random.uniform(key, (b, 2), minval=-max_shift, maxval=max_shift)
+    offset = jnp.concatenate([xy, jnp.zeros((b, 1))], axis=-1)  # (B, 3)
+    out = dict(batch)
+    for name, width in POSITION_ENTRIES:
+        if name not in batch:
+            continue
+        x = batch[name]
+        shift = offset.reshape((b,) + (1,) * (x.ndim - 2) + (3,)).astype(x.dtype)
+        out[name] = x.at[..., :width].add(shift)
+    return out
 
 
 def hue_rotation(angle: jax.Array) -> jax.Array:

@@ -115,6 +115,10 @@ def default_config() -> ml_collections.ConfigDict:
             # Std (world units) of Gaussian noise on the observed hand positions of each
             # training batch (ppi_jax.augment.perturb_proprio); 0: none. Not in validation.
             proprio_noise=0.0,
+            # Half-width (world units) of a random horizontal offset per training sample
+            # added to all its positions, inputs and targets (ppi_jax.augment.
+            # translate_scene); 0: none. Not in validation.
+            translate_max=0.0,
             # Colour jitter of each training sample (ppi_jax.augment.jitter_colors): a
             # brightness factor in [color_brightness_min, 1], a hue rotation of up to
             # color_max_hue rad, per-point noise of std color_point_std; the defaults
@@ -253,6 +257,7 @@ def validate_config(config, num_devices: int | None = None) -> None:
     _number(t.end_lr_fraction, "train.end_lr_fraction", lo=0.0, hi=1.0)
     _number(t.ema_power, "train.ema_power", lo=0.0, lo_open=True)
     _number(t.proprio_noise, "train.proprio_noise", lo=0.0)
+    _number(t.get("translate_max", 0.0), "train.translate_max", lo=0.0)
     _number(t.color_brightness_min, "train.color_brightness_min", lo=1e-3, hi=1.0)
     _number(t.color_max_hue, "train.color_max_hue", lo=0.0)
     _number(t.color_point_std, "train.color_point_std", lo=0.0)
@@ -337,8 +342,10 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
     ``loss_fn(params, batch, key) -> (loss, metrics)`` (``Policy.loss``). With
     ``t.proprio_noise > 0`` the batch's proprio positions are perturbed first
     (``augment.perturb_proprio``), with the ``t.color_*`` settings its colours
-    jittered (``augment.jitter_colors``), and with the ``t.object_*`` settings its
-    tracked object's colours (``augment.jitter_object_colors``). The batch's
+    jittered (``augment.jitter_colors``), with the ``t.object_*`` settings its
+    tracked object's colours (``augment.jitter_object_colors``), and with
+    ``t.translate_max > 0`` every sample moved by a horizontal offset
+    (``augment.translate_scene``). The batch's
     ``object_mask`` never reaches ``loss_fn``.
     """
     schedule = learning_rate_schedule(t)
@@ -349,6 +356,7 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
     object_jitter = dict(max_hue=float(t.object_max_hue), brightness=(
         float(t.object_brightness_min), float(t.object_brightness_max)),
         fraction=float(t.object_jitter_fraction))  # fmt: skip
+    translate_max = float(t.get("translate_max", 0.0))
 
     def step(state: TrainState, batch: dict):
         key = jax.random.fold_in(train_key, state.step)
@@ -357,6 +365,7 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
         # A key of its own, so that the proprio noise draws what it drew without jitter.
         batch = augment.jitter_colors(batch, jax.random.fold_in(aug_key, 1), **jitter)
         batch = augment.jitter_object_colors(batch, jax.random.fold_in(aug_key, 2), **object_jitter)
+        batch = augment.translate_scene(batch, jax.random.fold_in(aug_key, 3), translate_max)
         batch = {k: v for k, v in batch.items() if k != "object_mask"}
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (_, metrics), grads = grad_fn(state.params, batch, key)

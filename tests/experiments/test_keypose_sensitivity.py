@@ -28,6 +28,16 @@ def test_a_shift_moves_only_the_inputs_it_names():
     both = ks.shifted(obs, "both", shift)
     np.testing.assert_allclose(both["proprio"][..., 0], moved["proprio"][..., 0])
     np.testing.assert_allclose(both["points"], cloud["points"])
+    mask = np.zeros((3, 10), bool)
+    mask[:, :4] = True  # the tracked object's points
+    obj = ks.shifted(obs, "object", shift, mask)
+    np.testing.assert_allclose(obj["points"][:, :4] - obs["points"][:, :4], np.broadcast_to(
+        shift, (3, 4, 3)))  # fmt: skip
+    np.testing.assert_array_equal(obj["points"][:, 4:], obs["points"][:, 4:])
+    np.testing.assert_allclose(obj["query_points"], cloud["query_points"])
+    assert obj["proprio"] is obs["proprio"]
+    with pytest.raises(ValueError, match="mask"):
+        ks.shifted(obs, "object", shift)
     assert np.all(obs["proprio"] == _obs()["proprio"])  # the input is left as it was
 
 
@@ -53,8 +63,10 @@ def test_summary_splits_frames_by_the_hands_gripper_state():
     assert left["open"]["cloud"]["x"] == {"next": pytest.approx(0.95), "farthest": 0.8}
     assert left["closed"]["cloud"]["x"] == {"next": pytest.approx(0.05), "farthest": 0.2}
     assert out["right"]["closed"]["frames"] == 0 and out["right"]["closed"]["cloud"]["x"] is None
-    table = ks.format_table({"shift_mm": 20.0, "frames": 4, "split": "val", "arms": out})
+    table = ks.format_table({"shift_mm": 20.0, "frames": 4, "split": "val", "arms": out,
+                             "object_points": 12.0})  # fmt: skip
     assert "| left | open | 2 | 0.00 / 0.00 | 0.00 / 0.00 | 0.95 / 0.80 |" in table
+    assert "a median 12 of the policy's points" in table
     assert "| right | closed | 0 | n/a |" in table
 
 
@@ -64,7 +76,7 @@ def test_the_cli_measures_a_run(tiny_run, tmp_path, capsys):
     assert ks.main(["--workdir", workdir, "--frames", "6", "--batch_size", "4", "--split",
                     "train", "--json", str(out)]) == 0  # fmt: skip
     result = json.loads(out.read_text())
-    assert result["frames"] == 6 and result["split"] == "train"
+    assert result["frames"] == 6 and result["split"] == "train" and result["object_points"] >= 0
     for arm in ("left", "right"):
         phases = result["arms"][arm]
         assert phases["open"]["frames"] + phases["closed"]["frames"] == 6

@@ -337,6 +337,64 @@ def test_perturb_proprio_refuses_a_negative_std():
         augment.perturb_proprio({"proprio": jnp.zeros((1, 2, 8))}, jax.random.PRNGKey(0), -0.1)
 
 
+def _scene_batch(b=64, seed=0):
+    rng = np.random.default_rng(seed)
+    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)  # noqa: E731
+    return {"points": f(b, 10, 3), "features": f(b, 10, 3), "query_points": f(b, 4, 3),
+            "proprio": f(b, 2, 8), "keyposes": f(b, 2, 3, 8), "actions": f(b, 2, 5, 8),
+            "pointflow": f(b, 3, 4, 3), "lang": f(b, 2)}  # fmt: skip
+
+
+def test_translate_scene_moves_every_position_of_a_sample_by_one_horizontal_offset():
+    from ppi_jax import augment
+
+    batch = _scene_batch()
+    moved = augment.translate_scene(batch, jax.random.PRNGKey(1), 0.05)
+    offset = np.asarray(moved["points"] - batch["points"])[:, 0]  # (B, 3) of the first point
+    assert np.all(offset[:, 2] == 0) and np.all(np.abs(offset[:, :2]) <= 0.05)
+    assert offset[:, :2].std() > 0.02  # uniform in +-5 cm: std 2.9 cm, one per sample
+    for name in ("points", "query_points", "pointflow", "proprio", "keyposes", "actions"):
+        delta = np.asarray(moved[name] - batch[name])
+        expected = offset.reshape((64,) + (1,) * (delta.ndim - 2) + (3,))
+        np.testing.assert_allclose(delta[..., :3], np.broadcast_to(expected, delta[..., :3].shape),
+                                   atol=1e-6, err_msg=name)  # fmt: skip
+        assert np.all(delta[..., 3:] == 0), name  # quaternions, openness
+    # the geometry within a sample is unchanged: the target relative to the scene
+    rel = lambda b: np.asarray(b["keyposes"][:, :, 0, :3] - b["points"][:, :1])  # noqa: E731
+    np.testing.assert_allclose(rel(moved), rel(batch), atol=1e-6)
+    np.testing.assert_array_equal(moved["features"], batch["features"])
+    assert augment.translate_scene(batch, jax.random.PRNGKey(1), 0.0) is batch
+    with pytest.raises(ValueError, match=">= 0"):
+        augment.translate_scene(batch, jax.random.PRNGKey(1), -0.01)
+
+
+def test_the_train_step_translates_with_its_own_key_and_keeps_the_loss_key():
+    seen = {}
+
+    def loss_fn(params, batch, key):
+        seen["batch"], seen["key"] = batch, key
+        loss = jnp.sum(params["w"] ** 2) + 0.0 * jnp.sum(batch["points"])
+        return loss, {"loss": loss}
+
+    params, batch, out = {"w": jnp.ones(2)}, _scene_batch(), {}
+    for shift in (0.0, 0.05):
+        t = train.default_config().train
+        t.update(warmup_steps=0, num_steps=10, translate_max=shift, proprio_noise=0.02)
+        tx = train.make_optimizer(t)
+        state = train.TrainState(jnp.int32(0), params, params, tx.init(params))
+        step = train.make_train_step(loss_fn, tx, t, jax.random.PRNGKey(0))
+        jax.block_until_ready(step(state, batch))
+        out[shift] = {k: np.asarray(v) for k, v in seen["batch"].items()}
+        out[shift]["key"] = np.asarray(jax.random.key_data(seen["key"]))
+    np.testing.assert_array_equal(out[0.0]["key"], out[0.05]["key"])
+    np.testing.assert_array_equal(out[0.0]["points"], batch["points"])
+    moved = out[0.05]["points"] - out[0.0]["points"]
+    assert np.abs(moved).max() > 0.01 and np.abs(moved).max() <= 0.05 + 1e-6
+    # the proprio noise draws what it drew without the translation, then moves with it
+    np.testing.assert_allclose(out[0.05]["proprio"][:, :, :3] - out[0.0]["proprio"][:, :, :3],
+                               moved[:, :2, :], atol=1e-6)  # fmt: skip
+
+
 def _config_with(store="x.zarr", **edits):
     c = tiny_config(store)
     for dotted, value in edits.items():
@@ -352,6 +410,7 @@ def _config_with(store="x.zarr", **edits):
         ({"train__learning_rate": -1.0}, r"train.learning_rate=-1.0 must be > 0"),
         ({"train__b2": 1.0}, r"train.b2=1.0 must be < 1"),
         ({"train__proprio_noise": -0.01}, r"train.proprio_noise=-0.01 must be >= 0"),
+        ({"train__translate_max": -0.01}, r"train.translate_max=-0.01 must be >= 0"),
         ({"train__warmup_steps": 50}, r"warmup_steps=50 must be < num_steps=12"),
         ({"train__checkpoint_every": 0}, r"train.checkpoint_every=0 must be >= 1"),
         ({"data__val_fraction": 1.0}, r"data.val_fraction=1.0 must be <= 0.99"),
