@@ -31,6 +31,7 @@ import sys
 
 import numpy as np
 
+from experiments.report_cli import run_report
 from ppi_jax import errors
 
 ARMS = ("left", "right")
@@ -225,17 +226,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames < 1 or args.batch_size < 1:
         print("error: --frames and --batch_size must be >= 1", file=sys.stderr)
         return 2
-    try:
-        result = open_loop_errors(args.workdir, frames=args.frames, seed=args.seed,
-                                  batch_size=args.batch_size, which=args.which)  # fmt: skip
-    except (errors.UserError, OSError) as error:
-        print(f"error: {errors.one_line(error)}", file=sys.stderr)
-        return 2
-    print(format_table(result))
-    if args.json:
-        errors.write_json_atomic(args.json, result, indent=2)
-        print(f"wrote {args.json}")
-    return 0
+    return run_report(
+        lambda: open_loop_errors(args.workdir, frames=args.frames, seed=args.seed,
+                                 batch_size=args.batch_size, which=args.which),
+        format_table, args.json)  # fmt: skip
 
 
 if __name__ == "__main__":

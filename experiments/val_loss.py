@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from experiments.report_cli import run_report
 from ppi_jax import errors
 
 # Data settings that decide which frames a validation batch holds.
@@ -124,17 +125,10 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     which = int(args.which) if args.which.isdigit() else args.which
-    try:
-        result = val_losses(args.workdir, split_seed=args.split_seed, which=which,
-                            noise_seeds=args.noise_seeds, batches=args.batches)  # fmt: skip
-    except (errors.UserError, OSError) as error:
-        print(f"error: {errors.one_line(error)}", file=sys.stderr)
-        return 2
-    print(format_table(result))
-    if args.json:
-        errors.write_json_atomic(args.json, result, indent=2)
-        print(f"wrote {args.json}")
-    return 0
+    return run_report(
+        lambda: val_losses(args.workdir, split_seed=args.split_seed, which=which,
+                           noise_seeds=args.noise_seeds, batches=args.batches),
+        format_table, args.json)  # fmt: skip
 
 
 if __name__ == "__main__":
