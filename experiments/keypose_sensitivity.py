@@ -122,6 +122,9 @@ def keypose_sensitivity(workdir: str, *, frames: int = 64, shift_mm: float = 20.
     pool = ds.train_frames if split == "train" else ds.val_frames
     if len(pool) == 0:
         raise errors.ConfigError(f"{run_config.data.path}: no {split} frames")
+    if ds.object_points is None:
+        raise errors.ConfigError(f"{run_config.data.path}: the store marks no points of the "
+                                 "tracked object, which the 'object' shift moves")  # fmt: skip
     picked = pick_frames(pool, frames, seed)
     sample = jax.jit(policy.sample)
     shift = 1e-3 * float(shift_mm)
@@ -138,7 +141,7 @@ def keypose_sensitivity(workdir: str, *, frames: int = 64, shift_mm: float = 20.
             for i, axis in enumerate(AXES):
                 vec = np.zeros(3, np.float32)
                 vec[i] = shift
-                moved_obs = shifted(obs, name, vec, batch.get("object_mask"))
+                moved_obs = shifted(obs, name, vec, batch["object_mask"])
                 moved = jax.device_get(sample(params, moved_obs, key))
                 sens[(name, axis)].append(
                     sensitivities(base, moved["keyposes"][: len(chunk)], shift, i)
