@@ -27,6 +27,15 @@ learn where an object usually lies instead of reading where it is; when the obje
 place varies little across the demonstrations (lift_tray: a 17 mm spread across the
 handles), that prior costs the loss little. Under the offsets only the scene tells where
 the targets are.
+
+``shift_objects``: a demonstration as the same expert would have made it with every object
+moved by one random horizontal offset, the table and the robots' bases staying: the
+objects' points, the query points and the pointflow move by the offset, each hand's poses
+(measured, keyposes, actions) and its arm's points by the share of it that
+``labels.follow_weights`` gives (0 at the episode's start pose, 1 from the hand's first
+stop by the objects on). ``translate_scene`` moves the hands' start pose with the scene, so
+"the grasp lies at a fixed offset from the start pose" stays as good a cue as the scene; under
+this shift only the objects' points tell where the grasp goes.
 """
 
 from __future__ import annotations
@@ -86,6 +95,56 @@ def translate_scene(batch: dict, key: jax.Array, max_shift: float) -> dict:
         x = batch[name]
         shift = offset.reshape((b,) + (1,) * (x.ndim - 2) + (3,)).astype(x.dtype)
         out[name] = x.at[..., :width].add(shift)
+    return out
+
+
+def shift_objects(batch: dict, key: jax.Array, max_shift: float) -> dict:
+    """``batch`` as if its objects had lain a random horizontal offset away (module docstring).
+
+    One offset ``d`` uniform in +-``max_shift`` along x and y (z: 0) per sample. Points of
+    group 3 (objects, ``point_group``), ``query_points`` and ``pointflow`` move by ``d``;
+    points of group 1 / 2 (the left / right arm) by ``follow_proprio[:, arm] * d``; the hands'
+    ``proprio``, ``keyposes`` and ``actions`` positions by their ``follow_*`` weights times
+    ``d``; the static scene (group 0), quaternions and openness stay.
+
+    Args:
+      batch: a training batch with ``point_group (B, N)`` and ``follow_proprio (B, 2)``,
+        ``follow_keyposes (B, 2, K)``, ``follow_actions (B, 2, H)`` (``data.make_batch``).
+      key: PRNG key.
+      max_shift: half-width of the offset range (metres); 0 returns ``batch`` itself.
+    """
+    if max_shift < 0:
+        raise ValueError(f"object shift max_shift must be >= 0, got {max_shift}")
+    if max_shift == 0:
+        return batch
+    needed = ("point_group", "follow_proprio", "follow_keyposes", "follow_actions")
+    missing = [name for name in needed if name not in batch]
+    if missing:
+        raise ValueError(
+            f"object shift needs the batch's {missing} (data.make_batch of a store's "
+            f"segments and labels); the batch has {sorted(batch)}"
+        )
+    b = batch["points"].shape[0]
+    xy = jax.random.uniform(key, (b, 2), minval=-max_shift, maxval=max_shift)
+    d = jnp.concatenate([xy, jnp.zeros((b, 1))], axis=-1)  # (B, 3)
+    group = batch["point_group"]
+    arm_w = batch["follow_proprio"]  # (B, 2)
+    arm_points = jnp.where(group == 1, arm_w[:, :1], jnp.where(group == 2, arm_w[:, 1:], 0.0))
+    point_w = jnp.where(group == 3, 1.0, arm_points)
+    out = dict(batch)
+
+    def moved(x, w):  # x (..., >=3) positions first, w broadcast to x[..., 0]
+        d_b = d.reshape((b,) + (1,) * (x.ndim - 2) + (3,))
+        return x.at[..., :3].add((w[..., None] * d_b).astype(x.dtype))
+
+    out["points"] = moved(batch["points"], point_w)
+    for name in ("query_points", "pointflow"):
+        if name in batch:
+            out[name] = moved(batch[name], jnp.ones(batch[name].shape[:-1]))
+    out["proprio"] = moved(batch["proprio"], arm_w)
+    for name in ("keyposes", "actions"):
+        if name in batch:
+            out[name] = moved(batch[name], batch[f"follow_{name}"])
     return out
 
 

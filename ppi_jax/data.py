@@ -595,6 +595,12 @@ class Dataset(NamedTuple):
     # (T, N) bool: the points of the store's tracked object (its segment id), which
     # ``augment.jitter_object_colors`` may recolour; None: every point is the scene's.
     object_points: np.ndarray | None = None
+    # (T, N) int8: what each point is, 0 static scene, 1 / 2 the left / right arm, 3 an
+    # object (the segment ids clipped at 3); None: not known.
+    point_group: np.ndarray | None = None
+    # How much of a move of the objects each hand pose would follow (labels.follow_weights):
+    # {"proprio": (T, 2), "actions": (T, 2, H), "keyposes": (T, 2, K)}; None: not known.
+    follow: dict | None = None
 
 
 def input_crop(data_cfg) -> tuple | None:
@@ -773,10 +779,40 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
         object_points=observation.query_candidates(
             data["segment"], int(store["attrs"].get("tracked_object", 0)), xp=np
         ),
+        point_group=np.minimum(data["segment"], observation.OBJECT_SEGMENT_OFFSET).astype(np.int8),
+        follow=follow_labels(data, ends, lab, settings),
     )
 
 
+def follow_labels(data: dict, ends: np.ndarray, lab: dict, settings: LabelSettings) -> dict:
+    """``labels.follow_weights`` of every episode, concatenated (``Dataset.follow``).
+
+    Each arm's first stop is the episode's first keyframe before padding (the keyframe
+    rule on its joint velocities and commanded openness, ``pad_to`` 0).
+    """
+    kf_starts = np.concatenate([[0], lab["keyframe_ends"][:-1]])
+    parts: dict[str, list] = {}
+    for e, sl in enumerate(episode_slices(ends)):
+        action, proprio = data["action"][sl], data["proprio"][sl]
+        unpadded = labels.keyframe_indices(
+            arm_joint_velocities(data["joint_vel"][sl], settings.arm_joints), action[:, :, 7],
+            vel_threshold=settings.vel_threshold, cooldown=settings.cooldown, pad_to=0,
+        )  # fmt: skip
+        padded = lab["keyframes"][kf_starts[e] : lab["keyframe_ends"][e]]
+        next_kf = labels.next_keyframes(padded, len(action), settings.num_keyposes)
+        reach = labels.first_stops(unpadded, action[:, :, 7])
+        w = labels.follow_weights(proprio, action, reach, next_kf, settings.horizon)
+        for name, value in w.items():
+            parts.setdefault(name, []).append(value)
+    return {name: np.concatenate(value) for name, value in parts.items()}
+
+
 # ---------------------------------------------------------------------------- batches
+# Batch entries that only the training-time augmentation reads (``make_batch``).
+TRAINING_ONLY = ("object_mask", "point_group", "follow_proprio", "follow_actions",
+                 "follow_keyposes")  # fmt: skip
+
+
 def num_batches(num_frames: int, batch_size: int) -> int:
     """Full batches per epoch (the last partial batch is dropped)."""
     return num_frames // batch_size
@@ -798,8 +834,10 @@ def make_batch(ds: Dataset, frames: np.ndarray, rng: np.random.Generator) -> dic
     ``observation.policy_inputs`` (in numpy) of the frames, with ``ds.num_points``
     points drawn by ``subsample_indices`` from those inside the crop box, and
     ``object_mask (B, num_points)`` bool, which of them are the tracked object's (when
-    ``ds.object_points`` is set): a training-time input only (``augment``), never
-    the policy's.
+    ``ds.object_points`` is set), ``point_group (B, num_points)`` int8 (``Dataset.
+    point_group``) and ``follow_proprio (B, 2)``, ``follow_actions (B, 2, H)``,
+    ``follow_keyposes (B, 2, K)`` (``Dataset.follow``): training-time inputs only
+    (``augment``, :data:`TRAINING_ONLY`), never the policy's.
     """
     frame_obs = {
         "points": ds.points[frames],
@@ -814,6 +852,10 @@ def make_batch(ds: Dataset, frames: np.ndarray, rng: np.random.Generator) -> dic
     extra = {}
     if ds.object_points is not None:
         extra["object_mask"] = np.take_along_axis(ds.object_points[frames], idx, axis=-1)
+    if ds.point_group is not None:
+        extra["point_group"] = np.take_along_axis(ds.point_group[frames], idx, axis=-1)
+    if ds.follow is not None:
+        extra.update({f"follow_{name}": w[frames] for name, w in ds.follow.items()})
     return {
         **inputs,
         **extra,

@@ -222,3 +222,64 @@ def carry_points(local: np.ndarray, object_pose: np.ndarray) -> np.ndarray:
 def pointflow_targets(tracks: np.ndarray, next_kf: np.ndarray) -> np.ndarray:
     """tracks: (T, Nq, 3) world query points per frame; next_kf: (T, K) -> (T, K, Nq, 3)."""
     return np.asarray(tracks)[next_kf]
+
+
+# ------------------------------------------------------------------ object following
+def follow_weights(
+    proprio: np.ndarray, action: np.ndarray, reach: np.ndarray, next_kf: np.ndarray, horizon: int
+) -> dict[str, np.ndarray]:
+    """How much of a move of the objects each hand pose of one episode would follow.
+
+    The demonstrations' experts move each hand in a straight line from its start pose
+    to a first stop placed relative to the objects (``reach``), then only between such
+    stops. Had the objects been ``d`` further, the same expert from the same start would
+    have moved every pose by ``w * d``: ``w`` is the fraction of the way from the start
+    to the first stop (the projection on that line, clipped to [0, 1]) up to it, 1 from
+    it on, and 0 throughout for an arm that never closes its gripper (it reaches for no
+    object). ``augment.shift_objects`` applies these weights.
+
+    Args:
+      proprio: (T, 2, 8) measured poses; action: (T, 2, 8) commands.
+      reach: (2,) per arm the step of its first stop (its first keyframe before
+        padding), or -1 for an arm that reaches for no object.
+      next_kf: (T, K) the keyframes of the keyposes (``next_keyframes``).
+      horizon: H of the action chunks (``action_chunks``).
+    Returns:
+      ``proprio (T, 2)``, ``actions (T, 2, H)`` (index 0 the current pose, j >= 1 the
+      command j-1 steps on, as ``action_chunks``) and ``keyposes (T, 2, K)`` float32.
+    """
+    proprio, action = np.asarray(proprio, np.float64), np.asarray(action, np.float64)
+    n = action.shape[0]
+    reach = np.asarray(reach, np.int64)
+    start = proprio[0, :, :3]  # (2, 3)
+    # Where the hand stood at its first stop (the command there already leaves it).
+    stop = proprio[np.clip(reach, 0, n - 1), np.arange(2), :3]  # (2, 3)
+    line = stop - start
+    length2 = np.sum(line**2, axis=-1)  # (2,)
+
+    def fraction(pos: np.ndarray, step: np.ndarray) -> np.ndarray:
+        """(T, 2, 3) positions at (T,) steps -> (T, 2) weights."""
+        along = np.einsum("tad,ad->ta", pos - start, line) / np.maximum(length2, 1e-12)
+        w = np.where(length2 > 1e-6, np.clip(along, 0.0, 1.0), 1.0)
+        w = np.where(step[:, None] >= reach[None, :], 1.0, w)
+        return np.where(reach[None, :] >= 0, w, 0.0)
+
+    steps = np.arange(n)
+    w_cmd = fraction(action[..., :3], steps)  # (T, 2)
+    # The pose measured at t is where the commands up to t - 1 took the hand.
+    w_prop = fraction(proprio[..., :3], steps - 1)
+    idx = np.minimum(steps[:, None] + np.arange(horizon - 1)[None, :], n - 1)  # (T, H-1)
+    chunk = np.concatenate([w_prop[:, None], w_cmd[idx]], axis=1)  # (T, H, 2)
+    return {
+        "proprio": w_prop.astype(np.float32),
+        "actions": np.ascontiguousarray(np.swapaxes(chunk, 1, 2)).astype(np.float32),
+        "keyposes": np.ascontiguousarray(np.swapaxes(w_cmd[next_kf], 1, 2)).astype(np.float32),
+    }
+
+
+def first_stops(keyframes: np.ndarray, openness: np.ndarray) -> np.ndarray:
+    """(2,) per arm the first of an episode's unpadded ``keyframes`` (both arms share
+    them), or -1 for an arm whose commanded ``openness`` (T, 2) never closes."""
+    closes = np.any(gripper_closed(openness), axis=0)  # (2,)
+    first = int(np.asarray(keyframes)[0]) if len(keyframes) else -1
+    return np.where(closes, first, -1).astype(np.int64)

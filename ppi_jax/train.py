@@ -119,6 +119,11 @@ def default_config() -> ml_collections.ConfigDict:
             # added to all its positions, inputs and targets (ppi_jax.augment.
             # translate_scene); 0: none. Not in validation.
             translate_max=0.0,
+            # Half-width (world units) of a random horizontal move of the objects per
+            # training sample, the hands' poses and targets moved by the share of it the
+            # expert would have followed (ppi_jax.augment.shift_objects); 0: none. Not in
+            # validation.
+            object_shift_max=0.0,
             # Colour jitter of each training sample (ppi_jax.augment.jitter_colors): a
             # brightness factor in [color_brightness_min, 1], a hue rotation of up to
             # color_max_hue rad, per-point noise of std color_point_std; the defaults
@@ -258,6 +263,7 @@ def validate_config(config, num_devices: int | None = None) -> None:
     _number(t.ema_power, "train.ema_power", lo=0.0, lo_open=True)
     _number(t.proprio_noise, "train.proprio_noise", lo=0.0)
     _number(t.get("translate_max", 0.0), "train.translate_max", lo=0.0)
+    _number(t.get("object_shift_max", 0.0), "train.object_shift_max", lo=0.0)
     _number(t.color_brightness_min, "train.color_brightness_min", lo=1e-3, hi=1.0)
     _number(t.color_max_hue, "train.color_max_hue", lo=0.0)
     _number(t.color_point_std, "train.color_point_std", lo=0.0)
@@ -345,8 +351,9 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
     jittered (``augment.jitter_colors``), with the ``t.object_*`` settings its
     tracked object's colours (``augment.jitter_object_colors``), and with
     ``t.translate_max > 0`` every sample moved by a horizontal offset
-    (``augment.translate_scene``). The batch's
-    ``object_mask`` never reaches ``loss_fn``.
+    (``augment.translate_scene``), with ``t.object_shift_max > 0`` its objects
+    (``augment.shift_objects``). The batch's ``data.TRAINING_ONLY`` entries never reach
+    ``loss_fn``.
     """
     schedule = learning_rate_schedule(t)
     power, max_decay = float(t.ema_power), float(t.ema_max)
@@ -357,6 +364,7 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
         float(t.object_brightness_min), float(t.object_brightness_max)),
         fraction=float(t.object_jitter_fraction))  # fmt: skip
     translate_max = float(t.get("translate_max", 0.0))
+    object_shift_max = float(t.get("object_shift_max", 0.0))
 
     def step(state: TrainState, batch: dict):
         key = jax.random.fold_in(train_key, state.step)
@@ -366,7 +374,8 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, t, trai
         batch = augment.jitter_colors(batch, jax.random.fold_in(aug_key, 1), **jitter)
         batch = augment.jitter_object_colors(batch, jax.random.fold_in(aug_key, 2), **object_jitter)
         batch = augment.translate_scene(batch, jax.random.fold_in(aug_key, 3), translate_max)
-        batch = {k: v for k, v in batch.items() if k != "object_mask"}
+        batch = augment.shift_objects(batch, jax.random.fold_in(aug_key, 4), object_shift_max)
+        batch = {k: v for k, v in batch.items() if k not in data.TRAINING_ONLY}
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (_, metrics), grads = grad_fn(state.params, batch, key)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)

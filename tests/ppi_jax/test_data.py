@@ -417,6 +417,33 @@ def test_batch_contents_match_the_frames(store_path, dataset):
         one_hot = np.zeros(model_config().lang_dim)
         one_hot[dataset.instruction[f]] = 1
         np.testing.assert_array_equal(batch["lang"][i], one_hot)
+        # the training-only entries: each point's group from its segment id
+        np.testing.assert_array_equal(
+            batch["point_group"][i], np.minimum(d["segment"][f][nearest], 3)
+        )
+        np.testing.assert_array_equal(batch["object_mask"][i], batch["point_group"][i] == 3)
+        for name in ("proprio", "actions", "keyposes"):
+            np.testing.assert_array_equal(batch[f"follow_{name}"][i], dataset.follow[name][f])
+
+
+def test_follow_weights_are_zero_at_each_start_and_per_episode(store_path, dataset):
+    d = data.read_store(store_path)
+    starts = np.concatenate([[0], d["episode_ends"][:-1]])
+    assert np.all(dataset.follow["proprio"][starts] == 0)
+    w = dataset.follow["proprio"]
+    assert w.min() >= 0 and w.max() <= 1 and w.max() == 1  # the carrying hands follow fully
+    assert dataset.follow["actions"].shape == dataset.actions.shape[:3]
+    assert dataset.follow["keyposes"].shape == dataset.keyposes.shape[:3]
+    # every episode's weights are its own: labels.follow_weights of that episode alone
+    sl = data.episode_slices(d["episode_ends"])[2]
+    own = data.follow_labels(
+        {k: v[sl] for k, v in d["data"].items()},
+        np.array([sl.stop - sl.start]),
+        {"keyframes": dataset.keyframes[2], "keyframe_ends": np.array([len(dataset.keyframes[2])])},
+        data.label_settings(model_config(), data_config()),
+    )
+    for name, value in own.items():
+        np.testing.assert_array_equal(value, dataset.follow[name][sl])
 
 
 def test_val_batches_are_fixed(dataset):

@@ -411,6 +411,7 @@ def _config_with(store="x.zarr", **edits):
         ({"train__b2": 1.0}, r"train.b2=1.0 must be < 1"),
         ({"train__proprio_noise": -0.01}, r"train.proprio_noise=-0.01 must be >= 0"),
         ({"train__translate_max": -0.01}, r"train.translate_max=-0.01 must be >= 0"),
+        ({"train__object_shift_max": -0.01}, r"train.object_shift_max=-0.01 must be >= 0"),
         ({"train__warmup_steps": 50}, r"warmup_steps=50 must be < num_steps=12"),
         ({"train__checkpoint_every": 0}, r"train.checkpoint_every=0 must be >= 1"),
         ({"data__val_fraction": 1.0}, r"data.val_fraction=1.0 must be <= 0.99"),
