@@ -95,7 +95,8 @@ def test_geometry_only_features_make_the_outputs_colour_blind(full, denoise):
     cfg_none = cfg.copy_and_resolve_references()
     cfg_none.point_features = "none"
     pol_none = policy_lib.make_policy(cfg_none, pol.normalizer)
-    a, b = (_denoise(pol_none, params, x, kp, ct, t) for x in (batch, recoloured))
+    blind = jax.jit(lambda x: _denoise(pol_none, params, x, kp, ct, t))  # one compile, two calls
+    a, b = blind(batch), blind(recoloured)
     for name in a:
         np.testing.assert_allclose(a[name], b[name], atol=1e-6, err_msg=name)
 

@@ -176,13 +176,14 @@ def test_rotary_scale_keeps_the_parameters_and_changes_the_denoiser():
     nrm = policy_lib.default_normalizer(cfg)
     plain_policy = policy_lib.make_policy(cfg, nrm)
     fast_policy = policy_lib.make_policy(fast, nrm)
-    params = plain_policy.init(jax.random.PRNGKey(0), batch)
+    # jitted: one compile each, faster than the eager dispatch of every operation
+    params = jax.jit(plain_policy.init)(jax.random.PRNGKey(0), batch)
     assert jax.tree.structure(params) == jax.tree.structure(
         jax.eval_shape(fast_policy.init, jax.random.PRNGKey(0), batch)
     )
     key = jax.random.PRNGKey(5)
-    a, _ = plain_policy.loss(params, batch, key)
-    b, _ = fast_policy.loss(params, batch, key)
+    a, _ = jax.jit(plain_policy.loss)(params, batch, key)
+    b, _ = jax.jit(fast_policy.loss)(params, batch, key)
     assert abs(float(a) - float(b)) > 1e-4
     fast.rotary_scale = 0.0
     with pytest.raises(ValueError, match="rotary_scale"):
