@@ -205,9 +205,13 @@ def object_points_in_object_frame(
             f"no point of segment {segment_id} at frame 0: the tracked object is not visible"
         )
     chosen = observation.sample_queries_host(rng, mask, num_query)
-    r = _quat_to_matrix(np.asarray(object_pose0[3:7], np.float64))
-    local = (np.asarray(points0[chosen], np.float64) - object_pose0[:3]) @ r
-    return local
+    return world_to_object(points0[chosen], object_pose0)
+
+
+def world_to_object(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(..., 3) world points -> (..., 3) in the frame of ``pose`` (7,) [xyz, qxyzw], float64."""
+    pose = np.asarray(pose, np.float64)
+    return (np.asarray(points, np.float64) - pose[:3]) @ _quat_to_matrix(pose[3:7])
 
 
 def carry_points(local: np.ndarray, object_pose: np.ndarray) -> np.ndarray:

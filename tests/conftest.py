@@ -39,7 +39,7 @@ LONG_FILES = (
 )
 
 
-def pytest_collection_modifyitems(session, config, items):
+def pytest_collection_modifyitems(items):
     """Moves the tests of ``LONG_FILES`` to the front, in that order; the rest keep theirs."""
     rank = {name: i for i, name in enumerate(LONG_FILES)}
 
