@@ -25,24 +25,11 @@ import sys
 
 import numpy as np
 
-from experiments.overrides import parse_override
+from experiments.overrides import parse_override, training_config
 from experiments.report_cli import run_report
 from ppi_jax import errors
 
 AXES = ("x", "y")
-
-
-def task_config(task: str, preset: str, overrides=()):
-    """The task's training config with ``overrides`` ((dotted key, value), ...) set."""
-    import ml_collections
-
-    from experiments.configs import ppi as ppi_configs
-    from experiments.overrides import set_config_value
-
-    config = ml_collections.ConfigDict(ppi_configs.get_config(f"{task},{preset}").to_dict())
-    for key, value in overrides:
-        set_config_value(config, key, value)
-    return config
 
 
 def midpoints(local: np.ndarray) -> np.ndarray:
@@ -149,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"--draws must be >= 1 and --points >= 0, got {args.draws} and {args.points}"
             )
         try:
-            config = task_config(args.task, args.preset, args.overrides)
+            config = training_config(args.task, args.preset, args.overrides)
         except (ValueError, KeyError) as error:
             raise errors.ConfigError(str(error)) from error
         path = args.store or config.data.path

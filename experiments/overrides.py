@@ -42,3 +42,16 @@ def set_config_value(config, key: str, value) -> None:
         node[leaf] = value
     except TypeError as error:
         raise ValueError(f"--set {key}={value!r}: {error}") from None
+
+
+def training_config(task: str, preset: str = "cpu", overrides=()):
+    """The task's training config (``experiments/configs/ppi.py``, ``TASK,PRESET``), unlocked,
+    with ``overrides`` ((dotted key, value), ...) set; ValueError for an unknown key."""
+    import ml_collections
+
+    from experiments.configs import ppi as ppi_configs
+
+    config = ml_collections.ConfigDict(ppi_configs.get_config(f"{task},{preset}").to_dict())
+    for key, value in overrides:
+        set_config_value(config, key, value)
+    return config

@@ -24,23 +24,14 @@ import sys
 
 import numpy as np
 
-from experiments.overrides import parse_override
+from experiments.overrides import parse_override, training_config
 
 SEGMENT_NAMES = ("background", "left arm", "right arm")
 
 
 def task_config(task: str, overrides=()):
-    """The task's ``cpu`` training config with ``overrides`` ((dotted key, value), ...) set;
-    ValueError for an unknown key."""
-    import ml_collections
-
-    from experiments.configs import ppi as ppi_configs
-    from experiments.overrides import set_config_value
-
-    config = ml_collections.ConfigDict(ppi_configs.get_config(f"{task},cpu").to_dict())
-    for key, value in overrides:
-        set_config_value(config, key, value)
-    return config
+    """The task's ``cpu`` training config with ``overrides`` set (``overrides.training_config``)."""
+    return training_config(task, "cpu", overrides)
 
 
 def scene_points(task: str, variant: str, episodes: int, seed: int = 0, config=None) -> dict:
