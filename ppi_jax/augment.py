@@ -43,6 +43,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ppi_jax import observation
+
 
 def perturb_proprio(batch: dict, key: jax.Array, std: float) -> dict:
     """``batch`` with N(0, std^2) added to ``proprio[..., :3]`` (world units).
@@ -129,8 +131,9 @@ def shift_objects(batch: dict, key: jax.Array, max_shift: float) -> dict:
     d = jnp.concatenate([xy, jnp.zeros((b, 1))], axis=-1)  # (B, 3)
     group = batch["point_group"]
     arm_w = batch["follow_proprio"]  # (B, 2)
-    arm_points = jnp.where(group == 1, arm_w[:, :1], jnp.where(group == 2, arm_w[:, 1:], 0.0))
-    point_w = jnp.where(group == 3, 1.0, arm_points)
+    left, right = group == observation.SEGMENT_LEFT_ARM, group == observation.SEGMENT_RIGHT_ARM
+    arm_points = jnp.where(left, arm_w[:, :1], jnp.where(right, arm_w[:, 1:], 0.0))
+    point_w = jnp.where(group == observation.OBJECT_SEGMENT_OFFSET, 1.0, arm_points)
     out = dict(batch)
 
     def moved(x, w):  # x (..., >=3) positions first, w broadcast to x[..., 0]
