@@ -596,10 +596,10 @@ class Dataset(NamedTuple):
     # ``augment.jitter_object_colors`` may recolour; None: every point is the scene's.
     object_points: np.ndarray | None = None
     # (T, N) int8: what each point is, 0 static scene, 1 / 2 the left / right arm, 3 an
-    # object (the segment ids clipped at 3); None: not known.
+    # object (the segment ids clipped at 3); None: not loaded (load_dataset's with_follow).
     point_group: np.ndarray | None = None
     # How much of a move of the objects each hand pose would follow (labels.follow_weights):
-    # {"proprio": (T, 2), "actions": (T, 2, H), "keyposes": (T, 2, K)}; None: not known.
+    # {"proprio": (T, 2), "actions": (T, 2, H), "keyposes": (T, 2, K)}; None: not loaded.
     follow: dict | None = None
 
 
@@ -700,7 +700,7 @@ def _check_same_scene(paths: list[str], stores: list[dict]) -> None:
             )
 
 
-def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
+def load_dataset(path: str, model_cfg, data_cfg, seed: int, with_follow: bool = False) -> Dataset:
     """Reads a store (and ``data.extra_paths``), its cached labels, splits it, fits the normaliser.
 
     Args:
@@ -712,6 +712,8 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
         sizes) and ``episodes_per_store`` (> 0: the first that many episodes of each
         store) (see ``ppi_jax.train.default_config``).
       seed: split seed.
+      with_follow: also ``Dataset.point_group`` and ``Dataset.follow`` (the object shift's
+        inputs, ``augment.shift_objects``); without them (None) the batches carry neither.
     """
     paths = [path, *data_cfg.get("extra_paths", ())]
     per_store = int(data_cfg.get("episodes_per_store", 0))
@@ -752,6 +754,9 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
     lengths = np.diff(np.concatenate([[0], ends]))
     episode = np.repeat(np.arange(len(ends), dtype=np.int32), lengths)
     kf_starts = np.concatenate([[0], lab["keyframe_ends"][:-1]])
+    keyframes = [
+        lab["keyframes"][s:e] for s, e in zip(kf_starts, lab["keyframe_ends"], strict=True)
+    ]
     return Dataset(
         path=path,
         points=data["points"].astype(np.float32, copy=False),
@@ -763,9 +768,7 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
         actions=lab["actions"],
         keyposes=lab["keyposes"],
         pointflow=lab["pointflow"],
-        keyframes=[
-            lab["keyframes"][s:e] for s, e in zip(kf_starts, lab["keyframe_ends"], strict=True)
-        ],
+        keyframes=keyframes,
         train_episodes=train_eps,
         val_episodes=val_eps,
         train_frames=np.flatnonzero(np.isin(episode, train_eps)),
@@ -779,18 +782,24 @@ def load_dataset(path: str, model_cfg, data_cfg, seed: int) -> Dataset:
         object_points=observation.query_candidates(
             data["segment"], int(store["attrs"].get("tracked_object", 0)), xp=np
         ),
-        point_group=np.minimum(data["segment"], observation.OBJECT_SEGMENT_OFFSET).astype(np.int8),
-        follow=follow_labels(data, ends, lab, settings),
+        point_group=point_groups(data["segment"]) if with_follow else None,
+        follow=follow_labels(data, ends, keyframes, settings) if with_follow else None,
     )
 
 
-def follow_labels(data: dict, ends: np.ndarray, lab: dict, settings: LabelSettings) -> dict:
+def point_groups(segment: np.ndarray) -> np.ndarray:
+    """(..., N) segment ids -> (..., N) int8 groups (``Dataset.point_group``): the segment
+    ids with every object's clipped to ``observation.OBJECT_SEGMENT_OFFSET``."""
+    return np.minimum(segment, observation.OBJECT_SEGMENT_OFFSET).astype(np.int8)
+
+
+def follow_labels(data: dict, ends: np.ndarray, keyframes: list, settings: LabelSettings) -> dict:
     """``labels.follow_weights`` of every episode, concatenated (``Dataset.follow``).
 
-    Each arm's first stop is the episode's first keyframe before padding (the keyframe
-    rule on its joint velocities and commanded openness, ``pad_to`` 0).
+    ``keyframes``: each episode's (padded) keyframes, ``Dataset.keyframes``. Each arm's
+    first stop is the episode's first keyframe before padding (the keyframe rule on its
+    joint velocities and commanded openness, ``pad_to`` 0).
     """
-    kf_starts = np.concatenate([[0], lab["keyframe_ends"][:-1]])
     parts: dict[str, list] = {}
     for e, sl in enumerate(episode_slices(ends)):
         action, proprio = data["action"][sl], data["proprio"][sl]
@@ -798,8 +807,7 @@ def follow_labels(data: dict, ends: np.ndarray, lab: dict, settings: LabelSettin
             arm_joint_velocities(data["joint_vel"][sl], settings.arm_joints), action[:, :, 7],
             vel_threshold=settings.vel_threshold, cooldown=settings.cooldown, pad_to=0,
         )  # fmt: skip
-        padded = lab["keyframes"][kf_starts[e] : lab["keyframe_ends"][e]]
-        next_kf = labels.next_keyframes(padded, len(action), settings.num_keyposes)
+        next_kf = labels.next_keyframes(keyframes[e], len(action), settings.num_keyposes)
         reach = labels.first_stops(unpadded, action[:, :, 7])
         w = labels.follow_weights(proprio, action, reach, next_kf, settings.horizon)
         for name, value in w.items():

@@ -677,7 +677,10 @@ def train_and_evaluate(
     num_devices = mesh.devices.size
     validate_config(config, num_devices)
     t = config.train
-    ds = data.load_dataset(config.data.path, config.model, config.data, split_seed(config))
+    shift_on = float(config.train.get("object_shift_max", 0.0)) > 0  # its inputs only then
+    ds = data.load_dataset(
+        config.data.path, config.model, config.data, split_seed(config), with_follow=shift_on
+    )
     os.makedirs(workdir, exist_ok=True)
     # The store first: with train_epochs the step budget follows the store, and a changed
     # store would otherwise read as a changed train.num_steps.

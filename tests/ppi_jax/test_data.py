@@ -44,7 +44,7 @@ def store_path(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def dataset(store_path):
-    return data.load_dataset(store_path, model_config(), data_config(), seed=0)
+    return data.load_dataset(store_path, model_config(), data_config(), seed=0, with_follow=True)
 
 
 # ------------------------------------------------------------------------ reading
@@ -426,6 +426,18 @@ def test_batch_contents_match_the_frames(store_path, dataset):
             np.testing.assert_array_equal(batch[f"follow_{name}"][i], dataset.follow[name][f])
 
 
+def test_batches_carry_the_shift_inputs_only_when_loaded(store_path, dataset):
+    """Without ``with_follow`` (the default run: no object shift) the batches carry no
+    ``point_group`` or ``follow_*`` entries, and everything else is the same batch."""
+    plain = data.load_dataset(store_path, model_config(), data_config(), seed=0)
+    assert plain.point_group is None and plain.follow is None
+    a, b = data.train_batch(plain, 3, 4, 0), data.train_batch(dataset, 3, 4, 0)
+    shift_only = {"point_group", "follow_proprio", "follow_actions", "follow_keyposes"}
+    assert set(b) - set(a) == shift_only and shift_only <= set(data.TRAINING_ONLY)
+    for name, value in a.items():
+        np.testing.assert_array_equal(value, b[name], err_msg=name)
+
+
 def test_follow_weights_are_zero_at_each_start_and_per_episode(store_path, dataset):
     d = data.read_store(store_path)
     starts = np.concatenate([[0], d["episode_ends"][:-1]])
@@ -439,7 +451,7 @@ def test_follow_weights_are_zero_at_each_start_and_per_episode(store_path, datas
     own = data.follow_labels(
         {k: v[sl] for k, v in d["data"].items()},
         np.array([sl.stop - sl.start]),
-        {"keyframes": dataset.keyframes[2], "keyframe_ends": np.array([len(dataset.keyframes[2])])},
+        [dataset.keyframes[2]],
         data.label_settings(model_config(), data_config()),
     )
     for name, value in own.items():
