@@ -447,8 +447,8 @@ def test_batch_must_split_over_devices():
 def test_the_trainer_splits_the_store_by_split_seed(tmp_path, monkeypatch):
     seen = []
 
-    def load_dataset(path, model_cfg, data_cfg, seed):
-        seen.append(seed)
+    def load_dataset(path, model_cfg, data_cfg, seed, with_follow=False):
+        seen.append((seed, with_follow))
         raise KeyboardInterrupt  # stop before any training
 
     monkeypatch.setattr(data, "load_dataset", load_dataset)
@@ -458,7 +458,11 @@ def test_the_trainer_splits_the_store_by_split_seed(tmp_path, monkeypatch):
         cfg.data.split_seed = chosen
         with pytest.raises(KeyboardInterrupt):
             train.train_and_evaluate(cfg, str(tmp_path / "run"))
-    assert seen == [2, 5]
+    # The object shift's inputs are loaded only for a run that shifts the objects.
+    cfg.train.object_shift_max = 0.03
+    with pytest.raises(KeyboardInterrupt):
+        train.train_and_evaluate(cfg, str(tmp_path / "run"))
+    assert seen == [(2, False), (5, False), (5, True)]
 
 
 def test_validation_noise_follows_the_split_seed():
