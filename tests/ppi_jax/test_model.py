@@ -184,11 +184,13 @@ FAST_OVERFIT_VARIANTS = ("ppi", "continuous")
     [v if v in FAST_OVERFIT_VARIANTS else pytest.param(v, marks=pytest.mark.slow)
      for v in presets.VARIANTS],
 )  # fmt: skip
-def test_variant_initialises_and_overfits_one_batch(variant):
+def test_variant_initialises_and_overfits_one_batch(variant, full):
     cfg = tiny_config(variant)
     pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
     batch = policy_lib.example_batch(cfg, 4, jax.random.PRNGKey(11))
-    params = jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
+    # The full model starts from the module's initialisation (the same init key; the
+    # parameters do not depend on the batch size), the others from their own.
+    params = full[2] if variant == "ppi" else jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
     key = jax.random.PRNGKey(3)  # fixed noise and steps: a deterministic objective
     opt = optax.adam(3e-3)
     state = opt.init(params)
@@ -211,17 +213,39 @@ def test_variant_initialises_and_overfits_one_batch(variant):
     assert ("action_pos" in metrics) == stages[2]
 
 
-@pytest.mark.parametrize("variant", ["ppi", "keyframe"])
-def test_jit_vmap_sample_returns_unit_quaternions(variant):
-    cfg = tiny_config(variant)
-    pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
+def _vmapped_ddim(pol):
+    """``(params, obs (3, 1, ...), keys (3,)) -> samples``: DDIM 5 of each observation
+    under jit(vmap)."""
+    return jax.jit(
+        jax.vmap(lambda p, o, k: pol.sample(p, o, k, sampler="ddim", steps=5), (None, 0, 0))
+    )
+
+
+@pytest.fixture(scope="module")
+def ddim_full(full):
+    """The full policy's vmapped DDIM sampler, compiled once for the sampling tests."""
+    return _vmapped_ddim(full[1])
+
+
+def _stacked_obs(cfg):
+    """Three observations of batch 1, the points of two moved by +-1 cm."""
     obs = policy_lib.example_batch(cfg, 1, jax.random.PRNGKey(2), with_targets=False)
-    params = jax.jit(pol.init)(jax.random.PRNGKey(0), obs)
     stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, x, x]), obs)
     stacked["points"] = stacked["points"] + jnp.array([0.0, 0.01, -0.01])[:, None, None, None]
+    return stacked
+
+
+@pytest.mark.parametrize("variant", ["ppi", "keyframe"])
+def test_jit_vmap_sample_returns_unit_quaternions(variant, full, ddim_full):
+    cfg = tiny_config(variant)
+    stacked = _stacked_obs(cfg)
     keys = jax.random.split(jax.random.PRNGKey(9), 3)
-    fn = jax.jit(jax.vmap(lambda o, k: pol.sample(params, o, k, sampler="ddim", steps=5)))
-    out = fn(stacked, keys)
+    if variant == "ppi":  # the module's policy and its compiled sampler
+        out = ddim_full(full[2], stacked, keys)
+    else:
+        pol = policy_lib.make_policy(cfg, policy_lib.default_normalizer(cfg))
+        params = jax.jit(pol.init)(jax.random.PRNGKey(0), jax.tree.map(lambda x: x[0], stacked))
+        out = _vmapped_ddim(pol)(params, stacked, keys)
     assert out["actions"].shape == (3, 1, 2, cfg.horizon, 8)
     q = out["actions"][..., 3:7]
     np.testing.assert_allclose(jnp.linalg.norm(q, axis=-1), 1.0, atol=1e-5)
@@ -241,16 +265,20 @@ def test_jit_vmap_sample_returns_unit_quaternions(variant):
         )
 
 
-def test_ddim_eta0_sample_is_deterministic_and_ddpm_runs(full):
+def test_ddim_eta0_sample_is_deterministic_and_ddpm_runs(full, ddim_full):
     cfg, pol, params, batch = full
-    obs = {k: batch[k] for k in policy_lib.OBS_KEYS}
-    sample = jax.jit(pol.sample, static_argnames=("sampler", "steps"))
-    a = sample(params, obs, jax.random.PRNGKey(0), sampler="ddim", steps=5)
-    b = sample(params, obs, jax.random.PRNGKey(0), sampler="ddim", steps=5)
+    stacked = _stacked_obs(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    a = ddim_full(params, stacked, keys)
+    b = ddim_full(params, stacked, keys)
     np.testing.assert_array_equal(a["actions"], b["actions"])
-    d = sample(params, obs, jax.random.PRNGKey(1), sampler="ddim", steps=5)
+    # Other keys give other samples of the same observations.
+    d = ddim_full(params, stacked, jax.random.split(jax.random.PRNGKey(1), 3))
     assert float(jnp.max(jnp.abs(a["actions"] - d["actions"]))) > 1e-4
-    c = sample(params, obs, jax.random.PRNGKey(0), sampler="ddpm")
+    obs = {k: batch[k] for k in policy_lib.OBS_KEYS}
+    c = jax.jit(lambda p, o, k: pol.sample(p, o, k, sampler="ddpm"))(
+        params, obs, jax.random.PRNGKey(0)
+    )
     assert np.all(np.isfinite(c["actions"]))
 
 
