@@ -1,7 +1,7 @@
 """Every registered task: registry, interface shapes, jitted reset/step, and the expert.
 
 The expert test compiles one batched rollout per task (reset + step + plan in one program)
-and runs a full episode on 4 seeds; that compile dominates (about a minute per task on CPU).
+and runs a full episode on 2 seeds; that compile dominates (about a minute per task on CPU).
 """
 
 import subprocess
@@ -123,6 +123,7 @@ def test_interface_shapes(name):
 # (test_free_object_tasks.py, test_articulated_tasks.py), and the experts' success on 256
 # seeds is measured through the harness (README, docs/envs.md).
 FAST_EXPERT_TASKS = ("lift_ball",)
+EXPERT_BATCH = 2
 EXPERT_CASES = [
     name if name in FAST_EXPERT_TASKS else pytest.param(name, marks=pytest.mark.slow)
     for name in TASKS
@@ -131,24 +132,27 @@ EXPERT_CASES = [
 
 @pytest.mark.parametrize("name", EXPERT_CASES)
 def test_expert_rollout(name):
-    """jit(reset + step) on 4 seeds: shapes, finiteness, no success at reset, expert succeeds."""
+    """jit(reset + step) on 2 seeds: shapes, finiteness, no success at reset, expert succeeds."""
     env = registry.load(name)
     steps = env.max_episode_steps
+    # lift_ball's rollout is the quickstart notebook's expert cell in tiny mode (same env,
+    # key type, batch and steps), so the notebook test finds it in the compilation cache.
     out = rollout(
-        env, expert_policy(env), None, jax.random.PRNGKey(11), 4, steps, steps,
+        env, expert_policy(env), None, jax.random.key(11), EXPERT_BATCH, steps, steps,
         return_trajectory=True,
     )  # fmt: skip
     traj = jax.tree.map(np.asarray, out["trajectory"])
     obs, info = traj["obs"], traj["info"]
     obs_spec, info_spec = _expected_shapes(env)
     for key, (shape, _) in obs_spec.items():
-        assert obs[key].shape == (4, steps, *shape), key
+        assert obs[key].shape == (EXPERT_BATCH, steps, *shape), key
         if np.issubdtype(obs[key].dtype, np.floating):
             assert np.all(np.isfinite(obs[key])), key
     for key, (shape, _) in info_spec.items():
-        assert info[key].shape == (4, steps, *shape), key
+        assert info[key].shape == (EXPERT_BATCH, steps, *shape), key
     assert np.all(np.isfinite(info["object_pose"]))
-    np.testing.assert_array_equal(info["step"], np.broadcast_to(np.arange(steps), (4, steps)))
+    steps_seen = np.broadcast_to(np.arange(steps), (EXPERT_BATCH, steps))
+    np.testing.assert_array_equal(info["step"], steps_seen)
 
     # Observations are inside the crop box and labelled with valid entity ids.
     lo, hi = np.asarray(env.config.crop_lo), np.asarray(env.config.crop_hi)
@@ -172,13 +176,14 @@ def test_expert_rollout(name):
     if env.milestone_names:  # the expert passes every milestone on every seed
         np.testing.assert_array_equal(out["metrics"]["milestones_max"], 1.0)
 
-    grasp = info["grasp"]  # (4, T, 2, n)
+    grasp = info["grasp"]  # (EXPERT_BATCH, T, 2, n)
     if name == "push_box":
         assert not grasp.any()  # pushing with closed fingers never attaches the box
     elif name == "put_item_in_drawer":
         assert grasp[:, :, 0, 0].any(axis=1).all()  # the left hand carried the cube
         named = 1 + info["instruction"][:, 0] % 3  # drawer object named by the instruction
-        assert grasp[np.arange(4), :, 1, named].any(axis=1).all()  # the right hand pulled it
+        pulled = grasp[np.arange(EXPERT_BATCH), :, 1, named]
+        assert pulled.any(axis=1).all()  # the right hand pulled it
         assert not grasp[:, -1].any()  # and both let go
     elif name == "handover_item_easy":
         assert grasp[:, :, 1, 0].any(axis=1).all()  # the right hand carried the cube

@@ -136,7 +136,7 @@ def test_quickstart_runs_the_pipeline(quickstart, workdir):
 
     store = demos.read_demos(summary["demos"], load=False)
     assert store["num_episodes"] == TINY_DEMOS
-    assert store["attrs"]["env_config"]["num_points"] == 256  # the tiny env overrides
+    assert store["attrs"]["env_config"]["num_points"] == 2048  # the full-size env, tiny mode too
     assert (run / "train" / "training.png").stat().st_size > 1000
 
     from PIL import Image
