@@ -135,11 +135,12 @@ def test_relative_brightness_divides_by_the_cloud_mean():
 
 
 def _perturbed(params, seed=0):
-    """Randomises every parameter so zero-initialised AdaLN layers are active."""
-    leaves, tree = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
-    new = [x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
-    return jax.tree_util.tree_unflatten(tree, new)
+    """Randomises every parameter so zero-initialised AdaLN layers are active (the noise
+    drawn by NumPy on the host: JAX's random draws compile once per parameter shape)."""
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(
+        lambda x: np.asarray(x) + 0.05 * rng.standard_normal(x.shape, np.float32), params
+    )
 
 
 def test_continuous_loss_has_no_gradient_into_interface_stages(full):
@@ -157,21 +158,22 @@ def test_continuous_loss_has_no_gradient_into_interface_stages(full):
         continuous = dict(zeros, action_eps_pos=2.0 * out["action_eps_pos"],
                           action_eps_rot=2.0 * out["action_eps_rot"])  # fmt: skip
         keypose = dict(zeros, keypose_eps_pos=2.0 * out["keypose_eps_pos"])
-        return pullback(continuous)[0], pullback(keypose)[0]
+        return pullback(continuous)[0]["params"], pullback(keypose)[0]["params"]
 
     g, gk = loss_gradients(params)
-    g, gk = g["params"], gk["params"]
+    norms = jax.jit(lambda tree: {name: optax.tree.norm(x) for name, x in tree.items()})
+    g, gk = jax.device_get((norms(g), norms(gk)))  # per module, one compile for both
     for name in ("pointflow_stage", "keypose_stage", "pointflow_head", "pointflow_head_stack",
                  "pointflow_cross_0", "query_mlp", "open_keypose"):  # fmt: skip
-        norm = optax.tree.norm(g[name])
+        norm = g[name]
         assert float(norm) == 0.0, f"continuous loss leaks gradient into {name}: {norm}"
     # Shared parts do receive gradient from the continuous loss.
     for name in ("continuous_stage", "pose_heads", "traj_encoder", "cloud_cross_0",
                  "lang_cross_0", "proprio_cond_mlp"):  # fmt: skip
-        assert float(optax.tree.norm(g[name])) > 0.0, name
+        assert float(g[name]) > 0.0, name
     # The keypose loss trains the keypose and pointflow stages (the check is not vacuous).
-    assert float(optax.tree.norm(gk["keypose_stage"])) > 0.0
-    assert float(optax.tree.norm(gk["pointflow_stage"])) > 0.0
+    assert float(gk["keypose_stage"]) > 0.0
+    assert float(gk["pointflow_stage"]) > 0.0
 
 
 # CI time: the full model and the continuous-only one (the two ends of the ablation table)
@@ -193,7 +195,7 @@ def test_variant_initialises_and_overfits_one_batch(variant, full):
     params = full[2] if variant == "ppi" else jax.jit(pol.init)(jax.random.PRNGKey(0), batch)
     key = jax.random.PRNGKey(3)  # fixed noise and steps: a deterministic objective
     opt = optax.adam(3e-3)
-    state = opt.init(params)
+    state = jax.jit(opt.init)(params)  # one compile, not one eager zeros per leaf
 
     @jax.jit
     def step(p, s):

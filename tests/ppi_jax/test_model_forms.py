@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_model import tiny_config
+from test_model import _denoise, _noisy_inputs, tiny_config
 
 from ppi_jax import layers, presets
 from ppi_jax import policy as policy_lib
@@ -181,10 +181,13 @@ def test_rotary_scale_keeps_the_parameters_and_changes_the_denoiser():
     assert jax.tree.structure(params) == jax.tree.structure(
         jax.eval_shape(fast_policy.init, jax.random.PRNGKey(0), batch)
     )
-    key = jax.random.PRNGKey(5)
-    a, _ = jax.jit(plain_policy.loss)(params, batch, key)
-    b, _ = jax.jit(fast_policy.loss)(params, batch, key)
-    assert abs(float(a) - float(b)) > 1e-4
+    # One denoiser call each (a forward pass compiles in about half the time of the loss).
+    kp, ct = _noisy_inputs(cfg, jax.random.PRNGKey(5))
+    t = jnp.array([3, 40])
+    a, b = (jax.jit(lambda p, pol=pol: _denoise(pol, p, batch, kp, ct, t))(params)
+            for pol in (plain_policy, fast_policy))  # fmt: skip
+    for name in ("pointflow", "keypose_eps_pos", "action_eps_pos"):
+        assert float(jnp.max(jnp.abs(a[name] - b[name]))) > 1e-4, name
     fast.rotary_scale = 0.0
     with pytest.raises(ValueError, match="rotary_scale"):
         presets.validate(fast)
