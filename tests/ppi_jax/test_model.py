@@ -176,9 +176,10 @@ def test_continuous_loss_has_no_gradient_into_interface_stages(full):
     assert float(gk["pointflow_stage"]) > 0.0
 
 
-# CI time: the full model and the continuous-only one (the two ends of the ablation table)
-# run by default; the three intermediate variants (one compile each, ~40 s) are slow.
-FAST_OVERFIT_VARIANTS = ("ppi", "continuous")
+# CI time: the full model runs by default; the other variants (one compile each, 35-40 s)
+# are slow. The continuous-only variant's training (loss falling, its stages' terms only)
+# is also asserted by test_train.py's runs of the tiny continuous model.
+FAST_OVERFIT_VARIANTS = ("ppi",)
 
 
 @pytest.mark.parametrize(

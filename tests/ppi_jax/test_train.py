@@ -159,6 +159,8 @@ def test_training_reduces_the_loss(runs):
             assert np.isfinite(r["grad_norm"]) and r["grad_norm"] > 0
             assert r["lr"] > 0 and r["param_norm"] > 0 and r["update_norm"] > 0
             assert 0 <= r["data_wait_fraction"] <= 1
+            # The continuous-only variant trains its action terms and no interface stage.
+            assert "action_pos" in r and "pointflow" not in r and "keypose_pos" not in r
     vals = [r["step"] for r in metrics if r["split"] == "val"]
     assert vals == [4, 8, 12]
 
