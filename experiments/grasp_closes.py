@@ -20,24 +20,12 @@ import sys
 
 import numpy as np
 
+from envs_mjx.quaternions import quat_to_mat_xyzw_np
+from experiments.bridge.traces import OPEN_THRESHOLD
 from experiments.report_cli import run_report
 from ppi_jax import errors
 
 HANDS = ("left", "right")
-OPEN_THRESHOLD = 0.5  # a commanded openness below this closes the gripper (envs_mjx.base)
-
-
-def rotation_xyzw(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions [x, y, z, w] -> (..., 3, 3) rotation matrices."""
-    x, y, z, w = np.moveaxis(np.asarray(q, np.float64), -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
 
 
 def lasting_close(commanded_open: np.ndarray, hold_steps: int) -> int | None:
@@ -84,7 +72,7 @@ def grasp_closes(trace: dict, hand: int, obj: int, hold_steps: int = 8) -> dict:
         t = lasting_close(action[e, :, hand, 7], hold_steps)
         if t is not None:
             offset = proprio[e, t, hand, :3] - pose[e, t, obj, :3]
-            local = rotation_xyzw(pose[e, t, obj, 3:7]).T @ offset
+            local = quat_to_mat_xyzw_np(pose[e, t, obj, 3:7]).T @ offset
             horizontal = float(1000 * np.hypot(local[0], local[1]))
             out.update(close_step=int(t), local_mm=(1000 * local).round(1).tolist(),
                        horizontal_mm=round(horizontal, 1))  # fmt: skip

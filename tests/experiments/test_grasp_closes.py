@@ -12,13 +12,6 @@ T = 20
 QUARTER_TURN_Z = np.array([0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)])  # xyzw
 
 
-def test_rotation_of_a_quarter_turn_about_z_takes_x_to_y():
-    r = gc.rotation_xyzw(QUARTER_TURN_Z)
-    np.testing.assert_allclose(r @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
-    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(gc.rotation_xyzw([0.0, 0.0, 0.0, 1.0]), np.eye(3))
-
-
 def test_a_flicker_of_the_gripper_command_is_not_a_close():
     command = np.ones(T)
     command[3] = 0.0  # one step closed, then open again
